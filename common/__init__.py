@@ -1,0 +1,1 @@
+"""po4ao.common."""

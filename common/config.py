@@ -1,0 +1,395 @@
+"""The one configuration: typed dataclasses, TOML scenario presets and `--set` overrides.
+
+Every field carries a one-line docstring with its unit; those docstrings are also what
+`--help` prints for the `--set` keys (see `po4ao.common.cli`).
+"""
+
+from __future__ import annotations
+
+import ast
+import copy
+import dataclasses
+import functools
+import inspect
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+ARCSEC = math.pi / 180 / 3600
+"""One arcsecond [rad]."""
+
+
+class ConfigError(ValueError):
+    """A scenario file or override that does not fit the schema."""
+
+
+@dataclass
+class TelescopeConfig:
+    """The telescope pupil."""
+
+    diameter_m: float = 1.52
+    """Pupil diameter [m] (T152 at OHP)."""
+    central_obstruction: float = 0.0
+    """Central obstruction as a fraction of the diameter [-]."""
+    n_pupil_px: int = 60
+    """Phase samples across the pupil diameter [px]; a multiple of wfs.n_sub."""
+
+
+@dataclass
+class AtmosphereConfig:
+    """Multi-layer von Karman frozen-flow turbulence."""
+
+    seeing_arcsec: float = 1.0
+    """Seeing FWHM at 500 nm [arcsec]; r0 = 0.98 lambda / seeing."""
+    L0_m: float = 30.0
+    """Outer scale L0 [m]."""
+    cn2_fractions: list[float] = field(default_factory=lambda: [0.45, 0.1, 0.1, 0.25, 0.1])
+    """Fraction of the Cn2 integral in each layer [-] (normalised to 1)."""
+    wind_speed_m_s: list[float] = field(default_factory=lambda: [5.0, 4.0, 8.0, 10.0, 2.0])
+    """Wind speed of each layer [m/s]."""
+    wind_direction_deg: list[float] = field(default_factory=lambda: [0.0, 72.0, 144.0, 216.0, 288.0])
+    """Wind direction of each layer [deg], 0 = +x."""
+
+    @property
+    def r0_m(self) -> float:
+        """Fried parameter at 500 nm [m]."""
+        return 0.98 * 500e-9 / (self.seeing_arcsec * ARCSEC)
+
+
+@dataclass
+class DMConfig:
+    """The deformable mirror (ALPAO DM241 on PAPYRUS)."""
+
+    n_act_across: int = 17
+    """Actuators across the square grid [-]."""
+    n_valid: int = 241
+    """Valid actuators: the n_valid grid points nearest the centre [-]."""
+    pupil_pitches: float = 15.0
+    """Pupil diameter in actuator pitches [-] (15: the effective 15x15 DM on sky)."""
+    coupling: float = 0.36
+    """Mechanical coupling: influence of an actuator at its neighbour's position [-]."""
+    stroke_m: float = 5e-6
+    """Optical path difference at an actuator for a unit command [m]; commands clamp to +-1."""
+
+
+@dataclass
+class WFSConfig:
+    """The modulated pyramid wavefront sensor and its detector (OCAM2K EMCCD)."""
+
+    model: str = "fast"
+    """Optical model: 'fast' (geometric modulated pyramid) or 'diffractive' (Fourier optics)."""
+    modulation_lambda_over_d: float = 5.0
+    """Modulation radius [lambda/D] at the central wavelength."""
+    band_nm: list[float] = field(default_factory=lambda: [400.0, 900.0])
+    """Sensing band [nm]; its centre is the model's wavelength."""
+    n_sub: int = 30
+    """Detector pixels across each pupil image (subapertures across the pupil) [-]."""
+    n_modulation_points: int = 16
+    """Points on the modulation circle (diffractive model) [-]."""
+    throughput: float = 0.2
+    """Telescope + bench + detector quantum efficiency to the WFS [-]."""
+    read_noise_e: float = 0.3
+    """Read noise referred to the input, after EM gain [e- rms per pixel]."""
+    emccd_excess_noise: bool = True
+    """Model the EMCCD multiplication (excess noise factor sqrt(2))."""
+    noise: bool = True
+    """Photon and detector noise on (off for calibration checks)."""
+    calibration_amplitude_nm: float = 20.0
+    """Push-pull amplitude of each KL mode for the interaction matrix [nm rms]."""
+
+    @property
+    def wavelength_m(self) -> float:
+        """Central sensing wavelength [m]."""
+        return 0.5 * (self.band_nm[0] + self.band_nm[1]) * 1e-9
+
+
+@dataclass
+class StarConfig:
+    """The guide star."""
+
+    magnitude: float = 0.0
+    """V magnitude [mag]."""
+    zero_point_ph_s_m2_nm: float = 8.8e7
+    """Photon flux of a magnitude-0 star per unit bandwidth [photons/s/m^2/nm]."""
+
+
+@dataclass
+class VibrationConfig:
+    """Tip/tilt vibration lines (telescope tracking, fans)."""
+
+    frequencies_hz: list[float] = field(default_factory=list)
+    """Frequency of each line [Hz]."""
+    amplitudes_nm: list[float] = field(default_factory=list)
+    """Mean rms optical path of each line over the pupil [nm]."""
+    angles_deg: list[float] = field(default_factory=list)
+    """Direction of each line's tilt [deg], 0 = tip (x)."""
+    fluctuation_period_s: float = 6.0
+    """Time between independent strength levels of each line [s]."""
+    fluctuation_depth: float = 0.5
+    """Log-normal spread of each line's strength [-] (0 = steady)."""
+
+
+@dataclass
+class LoopConfig:
+    """Timing of the control loop."""
+
+    loop_hz: float = 500.0
+    """Loop (WFS frame) rate [Hz]."""
+    delay_frames: int = 2
+    """Total delay: a command computed from frame t shapes the measurement of frame t + d [frames]."""
+
+
+@dataclass
+class ControlConfig:
+    """Reconstruction and the integrator law (plant's internal RTC integrator and the actor's)."""
+
+    n_controlled_modes: int = 209
+    """KL modes kept in the command matrix [-]."""
+    gain: float = 0.4
+    """Integrator gain g in v_t = leak * v_(t-1) - g * o_t [-]."""
+    leak: float = 0.99
+    """Integrator leak alpha [-]."""
+
+
+@dataclass
+class ScienceConfig:
+    """The near-infrared science camera (CRED2)."""
+
+    wavelength_nm: float = 1450.0
+    """Science wavelength [nm]."""
+    padding: int = 4
+    """FFT zero-padding factor: PSF sampling is lambda / (padding D) [-]."""
+    decimation: int = 10
+    """Compute a science PSF every this many frames [frames]."""
+
+
+@dataclass
+class PlantConfig:
+    """The plant service."""
+
+    mode: str = "lockstep"
+    """'lockstep' (wait for each command; deterministic) or 'realtime' (tick on the wall clock)."""
+    seed: int = 1
+    """Seed of every random process of the plant (turbulence, noise, vibrations) [-]."""
+    cmd_timeout_s: float = 1.0
+    """Lockstep: wait this long for a command before the internal integrator takes the frame [s]."""
+    status_period_s: float = 1.0
+    """Time between status messages [s]."""
+
+
+@dataclass
+class Config:
+    """One experiment: the plant's physics and the loop's settings."""
+
+    name: str = "nominal"
+    """Scenario name."""
+    telescope: TelescopeConfig = field(default_factory=TelescopeConfig)
+    atmosphere: AtmosphereConfig = field(default_factory=AtmosphereConfig)
+    dm: DMConfig = field(default_factory=DMConfig)
+    wfs: WFSConfig = field(default_factory=WFSConfig)
+    star: StarConfig = field(default_factory=StarConfig)
+    vibration: VibrationConfig = field(default_factory=VibrationConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    science: ScienceConfig = field(default_factory=ScienceConfig)
+    plant: PlantConfig = field(default_factory=PlantConfig)
+
+    def validate(self) -> "Config":
+        """Raise ConfigError on inconsistent values; return self."""
+        a, w, t = self.atmosphere, self.wfs, self.telescope
+        n_layers = len(a.cn2_fractions)
+        if not (len(a.wind_speed_m_s) == len(a.wind_direction_deg) == n_layers) or n_layers == 0:
+            raise ConfigError("atmosphere: cn2_fractions, wind_speed_m_s and wind_direction_deg need one entry per layer")
+        v = self.vibration
+        if not len(v.frequencies_hz) == len(v.amplitudes_nm) == len(v.angles_deg):
+            raise ConfigError("vibration: frequencies_hz, amplitudes_nm and angles_deg need one entry per line")
+        if w.model not in ("fast", "diffractive"):
+            raise ConfigError(f"wfs.model must be 'fast' or 'diffractive', not {w.model!r}")
+        if t.n_pupil_px % w.n_sub:
+            raise ConfigError(f"telescope.n_pupil_px ({t.n_pupil_px}) must be a multiple of wfs.n_sub ({w.n_sub})")
+        if self.plant.mode not in ("lockstep", "realtime"):
+            raise ConfigError(f"plant.mode must be 'lockstep' or 'realtime', not {self.plant.mode!r}")
+        if self.loop.delay_frames < 1:
+            raise ConfigError("loop.delay_frames must be >= 1 (a command cannot act on the frame it was computed from)")
+        if not 0 < self.control.n_controlled_modes < self.dm.n_valid:
+            raise ConfigError("control.n_controlled_modes must be in 1 .. dm.n_valid - 1 (piston is never controlled)")
+        if self.dm.n_valid > self.dm.n_act_across ** 2:
+            raise ConfigError("dm.n_valid exceeds the grid")
+        return self
+
+
+# ---------------------------------------------------------------------------------------------
+# Field documentation (attribute docstrings are not kept at run time: read them from the source).
+
+
+@functools.cache
+def field_docs(cls: type) -> dict[str, str]:
+    """Map each field of a dataclass to the docstring written under it."""
+    tree = ast.parse(inspect.getsource(cls))
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    docs: dict[str, str] = {}
+    for node, nxt in zip(body, body[1:]):
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            if isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str):
+                docs[node.target.id] = nxt.value.value.strip()
+    return docs
+
+
+def describe(cfg: Config | None = None) -> list[tuple[str, str, Any, str]]:
+    """Every `section.key` with its type name, current value and docstring."""
+    cfg = cfg or Config()
+    rows = []
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            hints = typing.get_type_hints(type(value))
+            docs = field_docs(type(value))
+            for g in dataclasses.fields(value):
+                rows.append((f"{f.name}.{g.name}", _type_name(hints[g.name]), getattr(value, g.name), docs.get(g.name, "")))
+        else:
+            rows.append((f.name, _type_name(typing.get_type_hints(Config)[f.name]), value, field_docs(Config).get(f.name, "")))
+    return rows
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp)) if typing.get_origin(tp) is None else str(tp).replace("typing.", "")
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading, overriding, saving.
+
+
+def scenario_names() -> list[str]:
+    """Names of the scenario presets shipped with the package."""
+    root = resources.files("po4ao.common") / "scenarios"
+    return sorted(p.name.removesuffix(".toml") for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def scenario_path(name_or_path: str) -> Path:
+    """Resolve a preset name or a TOML file path."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.exists():
+            raise ConfigError(f"scenario file {p} does not exist")
+        return p
+    res = resources.files("po4ao.common") / "scenarios" / f"{name_or_path}.toml"
+    if not res.is_file():
+        raise ConfigError(f"unknown scenario {name_or_path!r}; presets: {', '.join(scenario_names())}")
+    return Path(str(res))
+
+
+def from_dict(data: dict[str, Any], base: Config | None = None) -> Config:
+    """Apply a nested dict (as read from TOML) onto `base` (default: the built-in defaults)."""
+    cfg = copy.deepcopy(base) if base else Config()
+    for key, value in data.items():
+        if isinstance(value, dict):
+            for sub, v in value.items():
+                _set(cfg, f"{key}.{sub}", v)
+        else:
+            _set(cfg, key, value)
+    return cfg
+
+
+def load(scenario: str = "nominal", overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Load a scenario preset (name) or TOML file (path), then apply `section.key=value` overrides."""
+    path = scenario_path(scenario)
+    with open(path, "rb") as fh:
+        try:
+            data = tomllib.load(fh)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: {exc}") from exc
+    cfg = from_dict(data)
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--set expects section.key=value, got {item!r}")
+        _set(cfg, key.strip(), _parse_value(raw.strip()))
+    return cfg.validate()
+
+
+def to_dict(cfg: Config) -> dict[str, Any]:
+    """The config as a nested plain dict."""
+    return dataclasses.asdict(cfg)
+
+
+def to_toml(cfg: Config) -> str:
+    """The effective config as TOML text (what `--print-config` prints and every run saves)."""
+    return tomli_w.dumps(to_dict(cfg))
+
+
+def from_toml(text: str) -> Config:
+    """Inverse of `to_toml`."""
+    return from_dict(tomllib.loads(text)).validate()
+
+
+def _parse_value(raw: str) -> Any:
+    """A TOML value if it parses as one (numbers, booleans, arrays), else the bare string."""
+    try:
+        return tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        return raw
+
+
+def _set(cfg: Config, dotted: str, value: Any) -> None:
+    parts = dotted.split(".")
+    target: Any = cfg
+    for part in parts[:-1]:
+        if not dataclasses.is_dataclass(target) or part not in {f.name for f in dataclasses.fields(target)}:
+            raise ConfigError(f"unknown config section {part!r} in {dotted!r}")
+        target = getattr(target, part)
+    name = parts[-1]
+    if not dataclasses.is_dataclass(target) or name not in {f.name for f in dataclasses.fields(target)}:
+        raise ConfigError(f"unknown config key {dotted!r}")
+    hint = typing.get_type_hints(type(target))[name]
+    setattr(target, name, _coerce(hint, value, dotted))
+
+
+def _coerce(hint: Any, value: Any, key: str) -> Any:
+    origin = typing.get_origin(hint)
+    try:
+        if origin is list:
+            (item,) = typing.get_args(hint)
+            if not isinstance(value, list):
+                raise TypeError
+            return [_coerce(item, v, key) for v in value]
+        if hint is bool:
+            if not isinstance(value, bool):
+                raise TypeError
+            return value
+        if hint is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise TypeError
+            return value
+        if hint is float:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise TypeError
+            return float(value)
+        if hint is str:
+            if not isinstance(value, str):
+                raise TypeError
+            return value
+    except TypeError:
+        raise ConfigError(f"{key}: expected {_type_name(hint)}, got {value!r}") from None
+    raise ConfigError(f"{key}: unsupported field type {hint}")
+
+
+@dataclass
+class BusConfig:
+    """How a service joins the Zenoh network (set by command-line flags, saved with the run)."""
+
+    loop: str = "papyrus"
+    """Loop name: every key lives under po4ao/<loop>/ so experiments on one network stay apart."""
+    mode: str = "peer"
+    """Zenoh mode: 'peer' (default, no router) or 'client' (of a router)."""
+    connect: list[str] = field(default_factory=list)
+    """Zenoh endpoints to connect to, e.g. tcp/127.0.0.1:7448."""
+    listen: list[str] = field(default_factory=list)
+    """Zenoh endpoints to listen on."""
+    zenoh_config: str | None = None
+    """A Zenoh JSON5 config file; the flags above override its fields."""
