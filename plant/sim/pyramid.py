@@ -1,0 +1,165 @@
+"""Modulated pyramid wavefront sensor, in two optical models with the same output.
+
+Both return the light in the four pupil images, per subaperture, as fractions of the incoming flux:
+`(4, n_valid_subapertures)` in the order (x-, y-), (x+, y-), (x-, y+), (x+, y+), where x+ is the half
+of the focal plane that a positive x-gradient of the optical path moves the spot into. The
+detector (noise) and the slope computation (`slopes`) are shared, so both models are calibrated
+and used the same way.
+
+- `GeometricPyramid` (fast): geometric optics. A ray with local tilt alpha on a pyramid modulated on
+  a circle of radius R spends a fraction (1/pi) arccos(-alpha_x / R) of the modulation period on the
+  x+ side, so the local signal is (2/pi) arcsin(alpha_x / R), saturating at +-1 for |alpha_x| >= R:
+  the sensor's known saturation beyond the modulation. Evaluated per phase sample, then averaged
+  over each subaperture (so unresolved high-order residuals reduce the sensitivity, as on sky).
+- `DiffractivePyramid`: Fourier optics. For each of K points on the modulation circle the pupil field
+  is propagated to the focal plane (FFT), multiplied by the pyramid's four-facet phase mask and
+  propagated back; the intensities are summed over the modulation. Monochromatic at the band centre.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.fft
+
+from .pupil import Pupil
+
+
+def _block_sum(a: np.ndarray, p: int) -> np.ndarray:
+    n = a.shape[-1] // p
+    return a.reshape(a.shape[:-2] + (n, p, n, p)).sum(axis=(-3, -1))
+
+
+class _PyramidBase:
+    def __init__(self, pupil: Pupil, n_sub: int, modulation_lambda_over_d: float, wavelength_m: float):
+        if pupil.n_px % n_sub:
+            raise ValueError("pupil samples must be a multiple of the subapertures across")
+        self.pupil = pupil
+        self.n_sub = n_sub
+        self.p = pupil.n_px // n_sub
+        """Phase samples across one subaperture [px]."""
+        self.wavelength_m = wavelength_m
+        self.modulation_lambda_over_d = modulation_lambda_over_d
+        self.modulation_rad = modulation_lambda_over_d * wavelength_m / pupil.diameter_m
+        """Modulation radius on sky [rad]."""
+        fill = _block_sum(pupil.mask.astype(float), self.p) / self.p**2
+        self.fill = fill
+        """Illuminated fraction of each subaperture, (n_sub, n_sub)."""
+        self.valid = fill >= 0.5
+        """Subapertures used for slopes, (n_sub, n_sub) bool."""
+        self.n_valid = int(self.valid.sum())
+
+    @property
+    def n_slopes(self) -> int:
+        return 2 * self.n_valid
+
+
+class GeometricPyramid(_PyramidBase):
+    """Fast geometric-optics modulated pyramid (see module docstring)."""
+
+    def __init__(self, pupil: Pupil, n_sub: int, modulation_lambda_over_d: float, wavelength_m: float):
+        super().__init__(pupil, n_sub, modulation_lambda_over_d, wavelength_m)
+        m = pupil.mask
+        n = pupil.n_px
+        # Finite differences between neighbouring samples that are both in the pupil; each belongs to
+        # the subaperture of its first sample.
+        self._mx = np.zeros((n, n), bool)
+        self._mx[:, :-1] = m[:, :-1] & m[:, 1:]
+        self._my = np.zeros((n, n), bool)
+        self._my[:-1, :] = m[:-1, :] & m[1:, :]
+        cx = _block_sum(self._mx.astype(float), self.p)
+        cy = _block_sum(self._my.astype(float), self.p)
+        self._inv_cx = np.where(cx > 0, 1 / np.maximum(cx, 1), 0.0)[self.valid]
+        self._inv_cy = np.where(cy > 0, 1 / np.maximum(cy, 1), 0.0)[self.valid]
+        total = m.sum()
+        self._flux = (self.fill * self.p**2 / total)[self.valid]  # share of the pupil's light per subaperture
+        self._scale = 1.0 / (pupil.pixel_m * self.modulation_rad)  # optical-path difference -> alpha / R
+        self._gx = np.zeros((n, n))
+        self._gy = np.zeros((n, n))
+
+    def local_signals(self, opd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Subaperture-averaged geometric signals (sx, sy) in [-1, 1] for an optical path map [m]."""
+        gx, gy = self._gx, self._gy
+        np.subtract(opd[:, 1:], opd[:, :-1], out=gx[:, :-1])
+        np.subtract(opd[1:, :], opd[:-1, :], out=gy[:-1, :])
+        sx = self._signal(gx, self._mx)
+        sy = self._signal(gy, self._my)
+        return sx * self._inv_cx, sy * self._inv_cy
+
+    def _signal(self, g: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        t = g * self._scale
+        np.clip(t, -1.0, 1.0, out=t)
+        np.arcsin(t, out=t)
+        t *= mask
+        return _block_sum(t, self.p)[self.valid] * (2 / math.pi)
+
+    def quadrants(self, opd: np.ndarray) -> np.ndarray:
+        """Light in the four pupil images per valid subaperture (fractions of the flux), (4, n_valid)."""
+        sx, sy = self.local_signals(opd)
+        f = 0.25 * self._flux
+        ax0, ax1 = 1 - sx, 1 + sx
+        return np.stack([f * ax0 * (1 - sy), f * ax1 * (1 - sy), f * ax0 * (1 + sy), f * ax1 * (1 + sy)])
+
+
+class DiffractivePyramid(_PyramidBase):
+    """Fourier-optics modulated pyramid (see module docstring): n_sub samples across the pupil, 2x padding."""
+
+    def __init__(
+        self,
+        pupil: Pupil,
+        n_sub: int,
+        modulation_lambda_over_d: float,
+        wavelength_m: float,
+        n_modulation_points: int,
+    ):
+        super().__init__(pupil, n_sub, modulation_lambda_over_d, wavelength_m)
+        n, M = n_sub, 2 * n_sub
+        self.M = M
+        self.amplitude = np.sqrt(self.fill)
+        """Field amplitude of each binned pupil sample (sqrt of its illuminated fraction)."""
+        self._inv_count = np.where(self.fill > 0, 1 / np.maximum(self.fill * self.p**2, 1), 0.0)
+        j = np.arange(n)
+        x = j[None, :] - (n - 1) / 2
+        y = j[:, None] - (n - 1) / 2
+        theta = 2 * np.pi * np.arange(n_modulation_points) / n_modulation_points
+        R = modulation_lambda_over_d
+        tilts = np.exp(2j * np.pi * R * (np.cos(theta)[:, None, None] * x + np.sin(theta)[:, None, None] * y) / n)
+        # Half-sample ramp: the focal plane is sampled at half-integer frequencies, so no sample sits on
+        # the pyramid's edges. Pupil placed at [n/2, 3n/2) of the padded array.
+        pos = j + n // 2
+        ramp = np.exp(-1j * np.pi * (pos[None, :] + pos[:, None]) / M)
+        self._input = (tilts * ramp * self.amplitude).astype(np.complex64)
+        k = np.arange(M)
+        nu = np.where(k < M // 2, k + 0.5, k + 0.5 - M)
+        s = n / 2  # each facet shifts its image by half a pupil: the four images tile the 2n x 2n plane
+        self._mask = np.exp(2j * np.pi * s * (np.abs(nu)[None, :] + np.abs(nu)[:, None]) / M).astype(np.complex64)
+        self._padded = np.zeros((n_modulation_points, M, M), np.complex64)
+        self._sl = slice(n // 2, n // 2 + n)
+        self._norm = 1.0 / (n_modulation_points * float(np.sum(self.amplitude**2)) * M * M)
+
+    def intensity(self, opd: np.ndarray) -> np.ndarray:
+        """Detector-plane intensity summed over the modulation, (2n, 2n), as fractions of the flux."""
+        binned = _block_sum(np.where(self.pupil.mask, opd, 0.0), self.p) * self._inv_count
+        phasor = np.exp((2j * np.pi / self.wavelength_m) * binned).astype(np.complex64)
+        self._padded[:, self._sl, self._sl] = self._input * phasor
+        f = scipy.fft.fft2(self._padded, workers=1, overwrite_x=False)
+        f *= self._mask
+        g = scipy.fft.ifft2(f, workers=1, overwrite_x=True, norm="forward")
+        return (g.real**2 + g.imag**2).sum(axis=0) * self._norm
+
+    def quadrants(self, opd: np.ndarray) -> np.ndarray:
+        """Light in the four pupil images per valid subaperture (fractions of the flux), (4, n_valid)."""
+        img = self.intensity(opd)
+        n = self.n_sub
+        # x+ focal half -> columns [0, n); y+ -> rows [0, n) (each facet shifts by -n/2).
+        blocks = (img[n:, n:], img[n:, :n], img[:n, n:], img[:n, :n])
+        return np.stack([b[self.valid] for b in blocks])
+
+
+def slopes(quadrants: np.ndarray) -> np.ndarray:
+    """Pyramid slopes [sx, sy] (2 n_valid,) normalised by the mean light per subaperture."""
+    q0, q1, q2, q3 = quadrants
+    norm = quadrants.sum() / quadrants.shape[1]
+    norm = max(norm, 1e-12)
+    return np.concatenate([(q1 + q3 - q0 - q2), (q2 + q3 - q0 - q1)]) / norm

@@ -1,0 +1,179 @@
+"""The whole single-conjugate AO plant: atmosphere + vibrations -> DM -> pyramid WFS + science camera.
+
+Time moves only through `reset(seed)` and `step(command)`. Frame t: the turbulence is at t, the DM
+holds the command computed from frame t - d (d = loop delay), the WFS measures the residual and the
+reconstructor gives o_t. `step(v_t)` queues v_t and moves to frame t + 1.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from po4ao.common.config import Config
+from po4ao.common.geometry import DMGeometry
+
+from ..calibration import Calibration, calibrate
+from .atmosphere import R0_WAVELENGTH_M, Atmosphere
+from .detector import EMCCD, photons_per_frame
+from .dm import DeformableMirror
+from .modal_basis import MODE_RMS_M, kl_basis, pupil_phase_covariance
+from .pupil import Pupil
+from .pyramid import DiffractivePyramid, GeometricPyramid, slopes
+from .science import ScienceCamera
+from .vibration import Vibrations
+
+
+@dataclass
+class Frame:
+    """What the plant knows after measuring one frame."""
+
+    frame: int
+    """Frame number t."""
+    obs: np.ndarray
+    """Reconstructed residual o_t in DM-command space (n_act,) [command units]."""
+    residual_nm: float
+    """True residual optical path rms over the pupil, piston removed [nm]."""
+    open_loop_nm: float
+    """Turbulence + vibration rms over the pupil, piston removed [nm]."""
+    oracle_nm: float
+    """Residual of a zero-delay, noise-free fit of the turbulence by the controlled modes [nm]."""
+    strehl: float
+    """Marechal estimate exp(-sigma^2) at the science wavelength [-]."""
+    n_saturated: int
+    """Actuators clamped at the stroke limit this frame."""
+    psf: np.ndarray | None = None
+    """Science PSF when one was taken this frame (decimated), else None."""
+
+
+def _rms_piston_free(opd: np.ndarray, mask: np.ndarray) -> float:
+    v = opd[mask]
+    return float(np.sqrt(max(np.mean(v * v) - np.mean(v) ** 2, 0.0)))
+
+
+class AOSystem:
+    """The simulated telescope + SCAO system of a `Config` (PAPYRUS by default)."""
+
+    def __init__(self, cfg: Config):
+        cfg.validate()
+        self.cfg = cfg
+        t, a, d, w = cfg.telescope, cfg.atmosphere, cfg.dm, cfg.wfs
+        self.dt_s = 1.0 / cfg.loop.loop_hz
+        self.delay = cfg.loop.delay_frames
+        self.pupil = Pupil(t.n_pupil_px, t.diameter_m, t.central_obstruction)
+        self.geometry = DMGeometry(d.n_act_across, d.n_valid)
+        self.dm = DeformableMirror(self.geometry, self.pupil, d.pupil_pitches, d.coupling, d.stroke_m)
+        self.atmosphere = Atmosphere(
+            t.n_pupil_px, self.pupil.pixel_m, a.r0_m, a.L0_m, a.cn2_fractions, a.wind_speed_m_s, a.wind_direction_deg, self.dt_s
+        )
+        v = cfg.vibration
+        self.vibrations = Vibrations(
+            self.pupil, v.frequencies_hz, v.amplitudes_nm, v.angles_deg, v.fluctuation_period_s, v.fluctuation_depth, self.dt_s
+        )
+        if w.model == "fast":
+            self.wfs = GeometricPyramid(self.pupil, w.n_sub, w.modulation_lambda_over_d, w.wavelength_m)
+        else:
+            self.wfs = DiffractivePyramid(self.pupil, w.n_sub, w.modulation_lambda_over_d, w.wavelength_m, w.n_modulation_points)
+        self.detector = EMCCD(w.read_noise_e, w.emccd_excess_noise)
+        self.photons = photons_per_frame(
+            cfg.star.magnitude, cfg.star.zero_point_ph_s_m2_nm, w.band_nm, t.diameter_m, t.central_obstruction, w.throughput, self.dt_s
+        )
+        """Detected WFS photons per frame [photons]."""
+        self.science = ScienceCamera(self.pupil, cfg.science.wavelength_nm * 1e-9, cfg.science.padding)
+        self.calibration = self._calibrate()
+        self._ctrl_basis = self.calibration.controlled_basis
+        self._mask = self.pupil.mask
+        self._n_pix = self.pupil.n_valid
+        self._rng = np.random.default_rng(0)
+        self.reset(cfg.plant.seed)
+
+    # -- calibration -------------------------------------------------------------------------
+    def _calibrate(self) -> Calibration:
+        a = self.cfg.atmosphere
+        cov = pupil_phase_covariance(self.pupil.mask, self.pupil.pixel_m, a.r0_m, a.L0_m)
+        modes, variances = kl_basis(self.dm.influence_matrix(), cov * (R0_WAVELENGTH_M / (2 * math.pi)) ** 2)
+        return calibrate(
+            lambda c: self.measure(self.dm.opd(c), noise=False),
+            modes,
+            variances,
+            self.cfg.control.n_controlled_modes,
+            self.cfg.wfs.calibration_amplitude_nm,
+        )
+
+    # -- time ------------------------------------------------------------------------------------
+    def reset(self, seed: int) -> Frame:
+        """Fresh turbulence, vibrations and noise for `seed`; flat DM; returns frame 0."""
+        atm, vib, noise = np.random.SeedSequence(seed).spawn(3)
+        self.atmosphere.reset(atm)
+        self.vibrations.reset(vib)
+        self._rng = np.random.default_rng(noise)
+        self.dm.reset()
+        self.science.reset()
+        n_act = self.geometry.n_valid
+        self._pending = collections.deque([np.zeros(n_act)] * (self.delay - 1))
+        self.frame = 0
+        return self._observe(self.dm.apply(np.zeros(n_act)))
+
+    def step(self, command: np.ndarray) -> Frame:
+        """Queue v_t (full DM command, computed from frame t) and measure frame t + 1."""
+        self._pending.append(np.asarray(command, dtype=float))
+        applied = self.dm.apply(self._pending.popleft())
+        self.atmosphere.step()
+        self.vibrations.step()
+        self.frame += 1
+        return self._observe(applied)
+
+    # -- measurement -----------------------------------------------------------------------------
+    def turbulence_opd(self) -> np.ndarray:
+        """Turbulence + vibrations at the current frame, zero outside the pupil [m]."""
+        opd = self.atmosphere.opd()
+        vib = self.vibrations.opd()
+        if vib is not None:
+            opd += vib
+        opd *= self._mask
+        return opd
+
+    def measure(self, opd: np.ndarray, noise: bool | None = None) -> np.ndarray:
+        """WFS slopes of a residual optical path map [m], with detector noise unless `noise` is False."""
+        q = self.wfs.quadrants(opd)
+        use_noise = self.cfg.wfs.noise if noise is None else noise
+        if use_noise:
+            q = self.detector.read(q * self.photons, self._rng)
+        return slopes(q)
+
+    def reconstruct(self, s: np.ndarray) -> np.ndarray:
+        """o = C (s - s_ref) [command units]."""
+        return self.calibration.command_matrix @ (s - self.calibration.reference_slopes)
+
+    def modal_coefficients(self, opd: np.ndarray, n: int | None = None) -> np.ndarray:
+        """Coefficients of an optical path map on the first n KL modes [nm] (least squares, orthonormal modes)."""
+        basis = self.calibration.modal_basis if n is None else self.calibration.modal_basis[:, :n]
+        inner = basis.T @ self.dm.project(np.where(self._mask, opd, 0.0)) / self._n_pix
+        return inner / MODE_RMS_M**2
+
+    def _observe(self, applied: np.ndarray) -> Frame:
+        turb = self.turbulence_opd()
+        self.last_turbulence = turb
+        residual = turb + self.dm.opd(applied) * self._mask
+        self.last_residual = residual
+        o = self.reconstruct(self.measure(residual))
+        open_nm = _rms_piston_free(turb, self._mask) * 1e9
+        res_m = _rms_piston_free(residual, self._mask)
+        fitted = self.modal_coefficients(turb, self.calibration.n_controlled)  # [nm], modes are 1 nm rms
+        oracle_var = max((open_nm**2 - float(fitted @ fitted)), 0.0)
+        psf = None
+        if self.frame % self.cfg.science.decimation == 0:
+            psf = self.science.expose(residual)
+        return Frame(
+            frame=self.frame,
+            obs=o,
+            residual_nm=res_m * 1e9,
+            open_loop_nm=open_nm,
+            oracle_nm=math.sqrt(oracle_var),
+            strehl=self.science.marechal(res_m),
+            n_saturated=int(np.count_nonzero(np.abs(applied) >= 1.0)),
+            psf=psf,
+        )
