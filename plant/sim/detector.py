@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 
@@ -34,11 +35,30 @@ class EMCCD:
         """Read noise after gain [e- rms]."""
         self.excess_noise = excess_noise
 
+    GAUSSIAN_ABOVE_E = 100.0
+    """Pixels expecting at least this many photo-electrons draw their (then Gaussian: skewness < 0.15)
+    output directly with the same mean and variance; fainter ones draw Poisson then Gamma exactly."""
+
     def read(self, expected_e: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """One noisy read of pixels with `expected_e` mean photo-electrons [e-]."""
-        n = rng.poisson(np.maximum(expected_e, 0.0)).astype(float)
-        if self.excess_noise:
-            n = rng.gamma(np.maximum(n, 1e-300)) * (n > 0)
-        if self.read_noise_e > 0:
-            n += rng.normal(0.0, self.read_noise_e, size=n.shape)
-        return n
+        out = np.empty(expected_e.shape)
+        lam = np.ascontiguousarray(expected_e, dtype=float).ravel()
+        _read(lam, self.excess_noise, self.read_noise_e, self.GAUSSIAN_ABOVE_E, rng, out.ravel())
+        return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _read(lam, excess, read_noise, gaussian_above, rng, out):  # pragma: no cover - compiled
+    gain_var = 2.0 if excess else 1.0
+    for i in range(lam.size):
+        m = max(lam[i], 0.0)
+        if m >= gaussian_above:
+            v = m + math.sqrt(m * gain_var + read_noise * read_noise) * rng.standard_normal()
+        else:
+            n = rng.poisson(m)
+            v = float(n)
+            if excess and n > 0:
+                v = rng.standard_gamma(float(n))
+            if read_noise > 0:
+                v += read_noise * rng.standard_normal()
+        out[i] = v

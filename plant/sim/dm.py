@@ -31,6 +31,11 @@ class DeformableMirror:
         d = (px[:, None] - act[None, :]) / self.pitch_px
         self.G = np.exp(np.log(coupling) * d**2)
         """1-D influence matrix (n_px, n_across) [-]."""
+        self._G_stroke = stroke_m * self.G
+        self._grid = np.zeros((geometry.n_across, geometry.n_across))
+        self._grid_flat = self._grid.reshape(-1)
+        self.n_saturated_now = 0
+        """Actuators clamped by the last `apply`."""
         self.n_saturated = 0
         """Actuator-frames clamped at the stroke limit since reset."""
         self.n_applied = 0
@@ -50,19 +55,20 @@ class DeformableMirror:
     def apply(self, command: np.ndarray) -> np.ndarray:
         """Set the mirror to `command` clamped to +-1, counting clamped actuators; returns what was applied."""
         clamped = np.clip(command, -1.0, 1.0)
-        self.n_saturated += int(np.count_nonzero(clamped != command))
+        self.n_saturated_now = int(np.count_nonzero(clamped != command))
+        self.n_saturated += self.n_saturated_now
         self.n_applied += self.n_act
         self.command = clamped
         return clamped
 
     def opd(self, command: np.ndarray | None = None) -> np.ndarray:
         """Optical path on the pupil grid for `command` (default: the applied one) [m], (n_px, n_px)."""
-        c = self.command if command is None else command
-        return self.stroke_m * (self.G @ self.geometry.to_grid(c) @ self.G.T)
+        self._grid_flat[self.geometry.index] = self.command if command is None else command
+        return self._G_stroke @ self._grid @ self.G.T
 
     def project(self, opd: np.ndarray) -> np.ndarray:
         """Influence functions' inner products with an optical path map: IF^T opd, (n_act,) [m px]."""
-        return self.geometry.from_grid(self.G.T @ opd @ self.G) * self.stroke_m
+        return (self._G_stroke.T @ opd @ self.G).reshape(-1)[self.geometry.index]
 
     def influence_matrix(self) -> np.ndarray:
         """Influence functions sampled on the pupil, (n_pupil_valid, n_act) [m per unit command]."""

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 import scipy.fft
 
@@ -64,42 +65,35 @@ class GeometricPyramid(_PyramidBase):
         n = pupil.n_px
         # Finite differences between neighbouring samples that are both in the pupil; each belongs to
         # the subaperture of its first sample.
-        self._mx = np.zeros((n, n), bool)
-        self._mx[:, :-1] = m[:, :-1] & m[:, 1:]
-        self._my = np.zeros((n, n), bool)
-        self._my[:-1, :] = m[:-1, :] & m[1:, :]
-        cx = _block_sum(self._mx.astype(float), self.p)
-        cy = _block_sum(self._my.astype(float), self.p)
-        self._inv_cx = np.where(cx > 0, 1 / np.maximum(cx, 1), 0.0)[self.valid]
-        self._inv_cy = np.where(cy > 0, 1 / np.maximum(cy, 1), 0.0)[self.valid]
+        mx = np.zeros((n, n), bool)
+        mx[:, :-1] = m[:, :-1] & m[:, 1:]
+        my = np.zeros((n, n), bool)
+        my[:-1, :] = m[:-1, :] & m[1:, :]
+        cx = _block_sum(mx.astype(float), self.p)
+        cy = _block_sum(my.astype(float), self.p)
+        # Weight of each difference in its subaperture's mean (0 where a sample is outside the pupil).
+        self._wx = mx / np.maximum(np.kron(cx, np.ones((self.p, self.p))), 1)
+        self._wy = my / np.maximum(np.kron(cy, np.ones((self.p, self.p))), 1)
+        self._sub_rows, self._sub_cols = (a.astype(np.int64) for a in np.nonzero(self.valid))
         total = m.sum()
-        self._flux = (self.fill * self.p**2 / total)[self.valid]  # share of the pupil's light per subaperture
+        flux = (self.fill * self.p**2 / total)[self.valid]  # share of the pupil's light per subaperture
+        self._quarter_flux = 0.25 * flux
         self._scale = 1.0 / (pupil.pixel_m * self.modulation_rad)  # optical-path difference -> alpha / R
-        self._gx = np.zeros((n, n))
-        self._gy = np.zeros((n, n))
 
     def local_signals(self, opd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Subaperture-averaged geometric signals (sx, sy) in [-1, 1] for an optical path map [m]."""
-        gx, gy = self._gx, self._gy
-        np.subtract(opd[:, 1:], opd[:, :-1], out=gx[:, :-1])
-        np.subtract(opd[1:, :], opd[:-1, :], out=gy[:-1, :])
-        sx = self._signal(gx, self._mx)
-        sy = self._signal(gy, self._my)
-        return sx * self._inv_cx, sy * self._inv_cy
-
-    def _signal(self, g: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        t = g * self._scale
-        np.clip(t, -1.0, 1.0, out=t)
-        np.arcsin(t, out=t)
-        t *= mask
-        return _block_sum(t, self.p)[self.valid] * (2 / math.pi)
+        q = self.quadrants(opd)
+        inv = 1.0 / np.maximum(q.sum(axis=0), 1e-300)
+        return (q[1] + q[3] - q[0] - q[2]) * inv, (q[2] + q[3] - q[0] - q[1]) * inv
 
     def quadrants(self, opd: np.ndarray) -> np.ndarray:
         """Light in the four pupil images per valid subaperture (fractions of the flux), (4, n_valid)."""
-        sx, sy = self.local_signals(opd)
-        f = 0.25 * self._flux
-        ax0, ax1 = 1 - sx, 1 + sx
-        return np.stack([f * ax0 * (1 - sy), f * ax1 * (1 - sy), f * ax0 * (1 + sy), f * ax1 * (1 + sy)])
+        q = np.empty((4, self.n_valid))
+        _geometric_quadrants(
+            np.ascontiguousarray(opd, dtype=float), self._wx, self._wy, self._scale, self.p, self._sub_rows, self._sub_cols,
+            self._quarter_flux, _ASIN, q,
+        )
+        return q
 
 
 class DiffractivePyramid(_PyramidBase):
@@ -157,9 +151,73 @@ class DiffractivePyramid(_PyramidBase):
         return np.stack([b[self.valid] for b in blocks])
 
 
+def _asin_series() -> np.ndarray:
+    """Coefficients c_k of asin(x) / x = sum c_k (x^2)^k on |x| <= 1/2 (least squares, error < 1e-9)."""
+    x = np.linspace(1e-6, 0.5, 4000)
+    return np.polynomial.polynomial.polyfit(x * x, np.arcsin(x) / x, 6)
+
+
+_ASIN = _asin_series()
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _asin(t, c):  # pragma: no cover - compiled
+    """arcsin on [-1, 1]: a polynomial on |t| <= 1/2, asin(t) = pi/2 - 2 asin(sqrt((1 - t) / 2)) above
+    (libm's asin costs ~13 ns; the geometric WFS evaluates thousands per frame)."""
+    a = abs(t)
+    if a > 0.5:
+        u = math.sqrt((1.0 - a) * 0.5)
+        z = u * u
+    else:
+        u = a
+        z = a * a
+    z2 = z * z
+    p = (c[0] + c[1] * z) + z2 * (c[2] + c[3] * z) + z2 * z2 * (c[4] + c[5] * z + z2 * c[6])  # Estrin
+    r = u * p
+    if a > 0.5:
+        r = math.pi / 2 - 2.0 * r
+    return r if t >= 0 else -r
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def _geometric_quadrants(opd, wx, wy, scale, p, rows, cols, quarter_flux, coef, q):  # pragma: no cover - compiled
+    """Per-sample (2/pi) arcsin(clip(alpha / R)) of both gradients, averaged per valid subaperture,
+    turned into the four pupil images' light: f/4 (1 +- sx)(1 +- sy)."""
+    k = 2.0 / math.pi
+    for s in range(rows.size):
+        ax = 0.0
+        ay = 0.0
+        for i in range(rows[s] * p, rows[s] * p + p):
+            for j in range(cols[s] * p, cols[s] * p + p):
+                if wx[i, j] > 0.0:
+                    ax += wx[i, j] * _asin(min(max((opd[i, j + 1] - opd[i, j]) * scale, -1.0), 1.0), coef)
+                if wy[i, j] > 0.0:
+                    ay += wy[i, j] * _asin(min(max((opd[i + 1, j] - opd[i, j]) * scale, -1.0), 1.0), coef)
+        sx = k * ax
+        sy = k * ay
+        f = quarter_flux[s]
+        q[0, s] = f * (1 - sx) * (1 - sy)
+        q[1, s] = f * (1 + sx) * (1 - sy)
+        q[2, s] = f * (1 - sx) * (1 + sy)
+        q[3, s] = f * (1 + sx) * (1 + sy)
+
+
 def slopes(quadrants: np.ndarray) -> np.ndarray:
     """Pyramid slopes [sx, sy] (2 n_valid,) normalised by the mean light per subaperture."""
-    q0, q1, q2, q3 = quadrants
-    norm = quadrants.sum() / quadrants.shape[1]
-    norm = max(norm, 1e-12)
-    return np.concatenate([(q1 + q3 - q0 - q2), (q2 + q3 - q0 - q1)]) / norm
+    out = np.empty(2 * quadrants.shape[1])
+    _slopes(np.ascontiguousarray(quadrants, dtype=float), out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _slopes(q, out):  # pragma: no cover - compiled
+    n = q.shape[1]
+    total = 0.0
+    for i in range(n):
+        total += q[0, i] + q[1, i] + q[2, i] + q[3, i]
+    inv = 1.0 / max(total / n, 1e-12)
+    for i in range(n):
+        a = q[3, i] - q[0, i]
+        b = q[1, i] - q[2, i]
+        out[i] = (a + b) * inv
+        out[n + i] = (a - b) * inv

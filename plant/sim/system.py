@@ -11,6 +11,7 @@ import collections
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from po4ao.common.config import Config
@@ -49,9 +50,28 @@ class Frame:
     """Science PSF when one was taken this frame (decimated), else None."""
 
 
-def _rms_piston_free(opd: np.ndarray, mask: np.ndarray) -> float:
-    v = opd[mask]
-    return float(np.sqrt(max(np.mean(v * v) - np.mean(v) ** 2, 0.0)))
+@numba.njit(cache=True, nogil=True)
+def _residual(turb, dm, mask, out):  # pragma: no cover - compiled
+    """out = (turb + dm) on the pupil, 0 outside (turb too is zeroed outside, in place); returns the
+    piston-free rms of turb and of out [m]."""
+    n = 0
+    s1t = s2t = s1r = s2r = 0.0
+    for i in range(turb.shape[0]):
+        for j in range(turb.shape[1]):
+            if mask[i, j]:
+                t = turb[i, j]
+                r = t + dm[i, j]
+                out[i, j] = r
+                n += 1
+                s1t += t
+                s2t += t * t
+                s1r += r
+                s2r += r * r
+            else:
+                out[i, j] = 0.0
+                turb[i, j] = 0.0
+    mt, mr = s1t / n, s1r / n
+    return math.sqrt(max(s2t / n - mt * mt, 0.0)), math.sqrt(max(s2r / n - mr * mr, 0.0))
 
 
 class AOSystem:
@@ -84,7 +104,10 @@ class AOSystem:
         """Detected WFS photons per frame [photons]."""
         self.science = ScienceCamera(self.pupil, cfg.science.wavelength_nm * 1e-9, cfg.science.padding)
         self.calibration = self._calibrate()
-        self._ctrl_basis = self.calibration.controlled_basis
+        # float32 halves the memory the per-frame products stream through (the matrices exceed L2).
+        self._command_matrix32 = self.calibration.command_matrix.astype(np.float32)
+        self._obs_ref = self.calibration.command_matrix @ self.calibration.reference_slopes
+        self._ctrl_basis_t = np.ascontiguousarray(self.calibration.controlled_basis.T)
         self._mask = self.pupil.mask
         self._n_pix = self.pupil.n_valid
         self._rng = np.random.default_rng(0)
@@ -129,11 +152,13 @@ class AOSystem:
     # -- measurement -----------------------------------------------------------------------------
     def turbulence_opd(self) -> np.ndarray:
         """Turbulence + vibrations at the current frame, zero outside the pupil [m]."""
+        return self._turbulence() * self._mask
+
+    def _turbulence(self) -> np.ndarray:
         opd = self.atmosphere.opd()
         vib = self.vibrations.opd()
         if vib is not None:
             opd += vib
-        opd *= self._mask
         return opd
 
     def measure(self, opd: np.ndarray, noise: bool | None = None) -> np.ndarray:
@@ -146,7 +171,7 @@ class AOSystem:
 
     def reconstruct(self, s: np.ndarray) -> np.ndarray:
         """o = C (s - s_ref) [command units]."""
-        return self.calibration.command_matrix @ (s - self.calibration.reference_slopes)
+        return (self._command_matrix32 @ s.astype(np.float32)).astype(float) - self._obs_ref
 
     def modal_coefficients(self, opd: np.ndarray, n: int | None = None) -> np.ndarray:
         """Coefficients of an optical path map on the first n KL modes [nm] (least squares, orthonormal modes)."""
@@ -155,14 +180,14 @@ class AOSystem:
         return inner / MODE_RMS_M**2
 
     def _observe(self, applied: np.ndarray) -> Frame:
-        turb = self.turbulence_opd()
+        turb = self._turbulence()
         self.last_turbulence = turb
-        residual = turb + self.dm.opd(applied) * self._mask
+        residual = np.empty_like(turb)
+        open_m, res_m = _residual(turb, self.dm.opd(applied), self._mask, residual)  # masks turb in place too
         self.last_residual = residual
         o = self.reconstruct(self.measure(residual))
-        open_nm = _rms_piston_free(turb, self._mask) * 1e9
-        res_m = _rms_piston_free(residual, self._mask)
-        fitted = self.modal_coefficients(turb, self.calibration.n_controlled)  # [nm], modes are 1 nm rms
+        open_nm = open_m * 1e9
+        fitted = self._ctrl_basis_t @ self.dm.project(turb) / (self._n_pix * MODE_RMS_M**2)  # [nm], 1 nm rms modes
         oracle_var = max((open_nm**2 - float(fitted @ fitted)), 0.0)
         psf = None
         if self.frame % self.cfg.science.decimation == 0:
@@ -174,6 +199,6 @@ class AOSystem:
             open_loop_nm=open_nm,
             oracle_nm=math.sqrt(oracle_var),
             strehl=self.science.marechal(res_m),
-            n_saturated=int(np.count_nonzero(np.abs(applied) >= 1.0)),
+            n_saturated=self.dm.n_saturated_now,
             psf=psf,
         )

@@ -1,0 +1,29 @@
+"""Figures of merit computed the same way by the plant's summaries and the analysis of telemetry."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def second_half(x: np.ndarray) -> np.ndarray:
+    """The frames after the first half (closed-loop statistics skip the convergence)."""
+    x = np.asarray(x)
+    return x[len(x) // 2 :]
+
+
+def rms_over_time(rms_per_frame: np.ndarray) -> float:
+    """Time-averaged rms: sqrt(mean over frames of the per-frame variance) [same unit]."""
+    x = np.asarray(rms_per_frame, dtype=float)
+    return float(np.sqrt(np.mean(x * x))) if x.size else float("nan")
+
+
+def gap_closed(controller_nm: float, reference_nm: float, oracle_nm: float) -> float:
+    """Share of the reference-to-oracle residual variance that the controller removes [-]."""
+    gap = reference_nm**2 - oracle_nm**2
+    return float((reference_nm**2 - controller_nm**2) / gap) if gap > 0 else float("nan")
+
+
+def modal_variance(modes_nm: np.ndarray) -> np.ndarray:
+    """Variance of each modal coefficient over frames (frames, modes) -> (modes,) [nm^2]."""
+    m = np.asarray(modes_nm, dtype=float)
+    return m.var(axis=0)

@@ -1,0 +1,175 @@
+"""The plant's loop bookkeeping: step the AO system, record per-frame figures and telemetry, summarise.
+
+Shared by the standalone run (internal integrator, no bus) and the plant service (commands over the
+bus, internal integrator as safe mode), so both report the same numbers the same way.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any
+
+import numpy as np
+
+from po4ao.common import config as config_mod
+from po4ao.common.integrator import Integrator
+from po4ao.common.metrics import rms_over_time, second_half
+from po4ao.common.telemetry import TelemetryWriter
+
+from .sim.system import AOSystem, Frame
+
+
+class PlantLoop:
+    """Steps an `AOSystem`; keeps the figures of every frame and, when asked, writes telemetry.
+
+    `frames` (when known) fixes the run length, so the long-exposure PSF is taken over the second
+    half, as the closed-loop statistics are.
+    """
+
+    def __init__(self, system: AOSystem, frames: int | None = None, telemetry: TelemetryWriter | None = None):
+        self.system = system
+        self.frames = frames
+        cfg = system.cfg
+        self.integrator = Integrator(system.geometry.n_valid, cfg.control.gain, cfg.control.leak)
+        """The internal (RTC) integrator: standalone controller and safe mode."""
+        self.telemetry = telemetry
+        self._rows: dict[str, list[float]] = {k: [] for k in ("residual_nm", "open_loop_nm", "oracle_nm", "strehl", "n_saturated", "safe_mode")}
+        self.safe_mode_frames = 0
+        self.current: Frame | None = None
+        self._t0 = time.perf_counter()
+        if telemetry is not None:
+            self._declare_telemetry(telemetry)
+
+    def _declare_telemetry(self, tw: TelemetryWriter) -> None:
+        s = self.system
+        n_act, n_modes = s.geometry.n_valid, s.calibration.modal_basis.shape[1]
+        crop = s.science.crop
+        tw.group("plant", {"config_toml": config_mod.to_toml(s.cfg), "loop_hz": s.cfg.loop.loop_hz, "delay_frames": s.delay})
+        self._tm = {
+            "frame": tw.stream("plant", "frame", (), np.int64, "frame", "Frame number t"),
+            "obs": tw.stream("plant", "obs", (n_act,), np.float32, "DM command units", "Reconstructed residual o_t = C (s_t - s_ref)"),
+            "command": tw.stream("plant", "command", (n_act,), np.float32, "DM command units", "Full DM command v_t computed from frame t (applied d frames later)"),
+            "residual_nm": tw.stream("plant", "residual_nm", (), np.float32, "nm", "True residual rms over the pupil, piston removed"),
+            "open_loop_nm": tw.stream("plant", "open_loop_nm", (), np.float32, "nm", "Turbulence + vibration rms, piston removed"),
+            "oracle_nm": tw.stream("plant", "oracle_nm", (), np.float32, "nm", "Zero-delay noise-free fit residual with the controlled modes"),
+            "strehl": tw.stream("plant", "strehl", (), np.float32, "1", "Marechal Strehl estimate at the science wavelength"),
+            "n_saturated": tw.stream("plant", "n_saturated", (), np.int32, "actuators", "Actuators clamped this frame"),
+            "safe_mode": tw.stream("plant", "safe_mode", (), np.uint8, "bool", "Command from the plant's internal integrator (no actor command)"),
+            "residual_modes_nm": tw.stream("plant", "residual_modes_nm", (n_modes,), np.float32, "nm", "True residual on the KL modes"),
+            "psf": tw.stream("plant", "psf", (crop, crop), np.float32, "fraction of flux", "Science PSF cut-outs (decimated)"),
+            "psf_frame": tw.stream("plant", "psf_frame", (), np.int64, "frame", "Frame of each PSF cut-out"),
+        }
+        tw.write("calibration", "modal_basis", s.calibration.modal_basis.astype(np.float32), "DM command units per nm", "KL modes (1 nm rms each)")
+        tw.write("calibration", "mask", s.geometry.mask.astype(np.uint8), "bool", "Valid actuators on the DM grid")
+        tw.write("calibration", "command_matrix", s.calibration.command_matrix.astype(np.float32), "DM command units", "Slopes -> DM commands")
+        tw.write("calibration", "n_controlled", np.array(s.calibration.n_controlled), "modes", "Controlled KL modes")
+
+    def reset(self, seed: int | None = None) -> Frame:
+        """Frame 0 of a fresh run (config's seed by default)."""
+        self.current = self.system.reset(self.system.cfg.plant.seed if seed is None else seed)
+        self.integrator.reset()
+        self._t0 = time.perf_counter()
+        return self.current
+
+    def internal_command(self) -> np.ndarray:
+        """The internal integrator's answer to the current frame (standalone control and safe mode)."""
+        assert self.current is not None
+        return self.integrator.step(self.current.obs)
+
+    def advance(self, command: np.ndarray, safe_mode: bool = False) -> Frame:
+        """Record the current frame with the command v_t that answers it, then step to the next frame."""
+        f = self.current
+        assert f is not None
+        # Safe mode continues from the last applied command, whoever computed it.
+        if not safe_mode:
+            self.integrator.reset(command)
+        self._record(f, command, safe_mode)
+        if self.frames is not None and f.frame + 1 == self.frames // 2:
+            self.system.science.reset()  # long exposure over the second half
+        self.current = self.system.step(command)
+        return self.current
+
+    def _record(self, f: Frame, command: np.ndarray, safe_mode: bool) -> None:
+        r = self._rows
+        r["residual_nm"].append(f.residual_nm)
+        r["open_loop_nm"].append(f.open_loop_nm)
+        r["oracle_nm"].append(f.oracle_nm)
+        r["strehl"].append(f.strehl)
+        r["n_saturated"].append(f.n_saturated)
+        r["safe_mode"].append(safe_mode)
+        self.safe_mode_frames += safe_mode
+        if self.telemetry is not None:
+            tm = self._tm
+            tm["frame"].append(f.frame)
+            tm["obs"].append(f.obs)
+            tm["command"].append(command)
+            tm["residual_nm"].append(f.residual_nm)
+            tm["open_loop_nm"].append(f.open_loop_nm)
+            tm["oracle_nm"].append(f.oracle_nm)
+            tm["strehl"].append(f.strehl)
+            tm["n_saturated"].append(f.n_saturated)
+            tm["safe_mode"].append(safe_mode)
+            tm["residual_modes_nm"].append(self.system.modal_coefficients(self.system.last_residual))
+            if f.psf is not None:
+                tm["psf"].append(self.system.science.cut(f.psf))
+                tm["psf_frame"].append(f.frame)
+
+    @property
+    def n_recorded(self) -> int:
+        return len(self._rows["residual_nm"])
+
+    def summary(self) -> dict[str, Any]:
+        """Figures of the run so far (closed-loop statistics over the second half)."""
+        r = {k: np.asarray(v, dtype=float) for k, v in self._rows.items()}
+        s = self.system
+        wall = time.perf_counter() - self._t0
+        n = self.n_recorded
+        le = s.science.long_exposure()
+        out = {
+            "scenario": s.cfg.name,
+            "wfs_model": s.cfg.wfs.model,
+            "frames": n,
+            "frames_per_s": n / wall if wall > 0 else float("nan"),
+            "residual_nm_rms": rms_over_time(second_half(r["residual_nm"])),
+            "open_loop_nm_rms": rms_over_time(second_half(r["open_loop_nm"])),
+            "oracle_nm_rms": rms_over_time(second_half(r["oracle_nm"])),
+            "strehl_1450": s.science.strehl(le),
+            "peak_intensity": s.science.peak_intensity(le),
+            "strehl_marechal_mean": float(np.mean(second_half(r["strehl"]))) if n else float("nan"),
+            "saturation_fraction": s.dm.n_saturated / max(s.dm.n_applied, 1),
+            "safe_mode_frames": int(self.safe_mode_frames),
+            "photons_per_frame": s.photons,
+            "science_wavelength_nm": s.cfg.science.wavelength_nm,
+            "gain": s.cfg.control.gain,
+            "leak": s.cfg.control.leak,
+            "seed": s.cfg.plant.seed,
+        }
+        return out
+
+    def finish(self) -> dict[str, Any]:
+        """The summary, also stored in the telemetry file with the long-exposure PSF; call once at the end."""
+        out = self.summary()
+        if self.telemetry is not None:
+            sci = self.system.science
+            self.telemetry.write("plant", "long_exposure", sci.cut(sci.long_exposure()).astype(np.float32), "fraction of flux", "Long-exposure PSF (second half)")
+            self.telemetry.write("plant", "diffraction_limited", sci.cut(sci.diffraction_limited).astype(np.float32), "fraction of flux", "Diffraction-limited PSF")
+            self.telemetry.group("plant").attrs["summary_json"] = json.dumps(out)
+            self.telemetry.flush()
+        return out
+
+
+def run_standalone(cfg: config_mod.Config, frames: int, telemetry: TelemetryWriter | None = None, progress: bool = True) -> dict[str, Any]:
+    """Closed loop on the plant's internal integrator, no bus: `frames` frames from reset."""
+    from tqdm import tqdm
+
+    loop = PlantLoop(AOSystem(cfg), frames=frames, telemetry=telemetry)
+    loop.reset()
+    with tqdm(total=frames, desc=f"{cfg.name} closed loop", unit="frame", disable=not progress, mininterval=0.5) as bar:
+        for i in range(frames):
+            loop.advance(loop.internal_command())
+            if i % 256 == 255:
+                bar.update(256)
+                bar.set_postfix(residual_nm=f"{loop.current.residual_nm:.0f}", refresh=False)
+        bar.update(frames % 256)
+    return loop.finish()
