@@ -2,9 +2,16 @@
 
 Each layer is an Assemat & Wilson (2006) "infinite" phase screen: a window slightly larger than the
 pupil that is extended, a line at a time, on whichever side the wind carries it toward, with new
-phase drawn conditionally on the two edge lines (aotools builds the conditioning matrices A and B).
+phase drawn conditionally on a Fried & Clark (2008) stencil of the window (dense at the edge,
+sparse deep inside, which keeps the large scales right; aotools builds the matrices A and B).
 Because a square window can be extended on any edge with the same matrices, a layer can move in
-any direction. Sub-pixel motion is bilinear interpolation of the window.
+any direction. The window is a quarter of the pupil wider than the pupil on each side: the
+conditional extension is least exact at the scale of the window, and the guard keeps the pupil's
+scales within 10 % of von Karman (tests/unit/test_atmosphere.py).
+
+Sub-pixel motion is bilinear interpolation of the window, as in hcipy's and most AO simulators'
+frozen flow. It smooths the sample-scale structure at fractional offsets (structure function at one
+sample up to ~25 % low, at four samples < 10 %): scales well below the DM pitch (4 samples).
 
 Screens are generated for r0 = 1 m and scaled: a layer with Cn2 fraction f has r0_l = r0 f^(-3/5), so
 its phase is r0^(-5/6) f^(1/2) times the unit screen. Phase is kept as optical path difference [m]
@@ -33,15 +40,32 @@ _NORMALS = 256
 """Standard normals drawn ahead per layer (one line of new phase uses `width` of them)."""
 
 
-def extension_matrices(width: int, pixel_m: float, L0_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """A (width, 2 width) and B (width, width) that add one line beside two existing ones (r0 = 1 m).
+class _FriedClarkStencil(infinitephasescreen.PhaseScreen):
+    """aotools' conditional-extension matrices with the Fried & Clark (2008) stencil (dense near the
+    edge, sparse far into the window), for von Karman statistics; no screen is generated."""
 
-    new = A @ [line 0, line 1] + B @ z with z standard normal; line 0 is the one next to the new line.
+    def __init__(self, width: int, pixel_m: float, L0_m: float):
+        self.nx_size = self.requested_nx_size = self.stencil_length = width
+        self.stencil_length_factor = 1  # the stencil stays inside the window
+        self.pixel_scale = pixel_m
+        self.r0 = 1.0
+        self.L0 = L0_m
+        self.set_X_coords()
+        infinitephasescreen.PhaseScreenKolmogorov.set_stencil_coords(self)
+        self.calc_seperations()
+        self.make_covmats()  # turb.phase_covariance: von Karman
+        self.makeAMatrix()
+        self.makeBMatrix()
+
+
+def extension_matrices(width: int, pixel_m: float, L0_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A (width, n_stencil), B (width, width) and the stencil (n_stencil, 2) that add one line (r0 = 1 m).
+
+    new = A @ z_stencil + B @ xi with xi standard normal; stencil rows are (line, position): line 0
+    is the window's edge line next to the new one, positions run along the line.
     """
-    ref = infinitephasescreen.PhaseScreenVonKarman(width, pixel_m, 1.0, L0_m, random_seed=0, n_columns=2)
-    # aotools' stencil is its first two rows, row-major, and the new row lands before row 0.
-    assert ref.stencil_coords.shape[0] == 2 * width and np.all(ref.stencil_coords[:width, 0] == 0)
-    return np.ascontiguousarray(ref.A_mat), np.ascontiguousarray(ref.B_mat)
+    ref = _FriedClarkStencil(width, pixel_m, L0_m)
+    return np.ascontiguousarray(ref.A_mat), np.ascontiguousarray(ref.B_mat), ref.stencil_coords.astype(np.int64)
 
 
 class Atmosphere:
@@ -57,6 +81,7 @@ class Atmosphere:
         wind_speed_m_s: list[float],
         wind_direction_deg: list[float],
         dt_s: float,
+        guard_px: int | None = None,
     ):
         f = np.asarray(cn2_fractions, dtype=float)
         if np.any(f < 0) or f.sum() <= 0:
@@ -74,8 +99,12 @@ class Atmosphere:
         ) * (dt_s / pixel_m)
         """Motion of each layer (vx, vy) per frame [px]."""
         self._max_lines_per_step = int(np.ceil(np.abs(self.velocities_px).sum(axis=1).max())) + 2
-        self.width = n_px + 2  # one sample of margin each side for the bilinear shift
-        self.A, self.B = extension_matrices(self.width, pixel_m, L0_m)
+        # One sample each side for the bilinear shift, plus `guard_px` each side so that the scales the
+        # pupil sees are well inside the window (the conditional extension is least exact at its scale).
+        guard_px = max(2, n_px // 4) if guard_px is None else guard_px
+        self.width = n_px + 2 + 2 * guard_px
+        self.guard_px = guard_px
+        self.A, self.B, self.stencil = extension_matrices(self.width, pixel_m, L0_m)
         size = self.width + 2 * MARGIN
         n_layers = len(f)
         self._buffers = np.zeros((n_layers, size, size))
@@ -119,13 +148,13 @@ class Atmosphere:
             for l in np.flatnonzero(self._used + self._max_lines_per_step > _NORMALS):
                 self._normals[l] = self._rngs[l].standard_normal((_NORMALS, self.width))
                 self._used[l] = 0
-        _advance(self._buffers, self._origins, self._offsets, self.velocities_px, self.A, self.B, self._normals, self._used)
+        _advance(self._buffers, self._origins, self._offsets, self.velocities_px, self.A, self.B, self.stencil, self._normals, self._used)
         self.frame += 1
 
     def opd(self) -> np.ndarray:
         """Turbulent optical path difference on the pupil grid [m], (n_px, n_px), a new array."""
         out = np.empty((self.n_px, self.n_px))
-        _sum_bilinear(self._buffers, self._origins, self._offsets, self._weights, out)
+        _sum_bilinear(self._buffers, self._origins + self.guard_px, self._offsets, self._weights, out)
         return out
 
     def layer_phase(self, layer: int) -> np.ndarray:
@@ -133,7 +162,7 @@ class Atmosphere:
         w = np.zeros(self.n_layers)
         w[layer] = 1.0
         out = np.empty((self.n_px, self.n_px))
-        _sum_bilinear(self._buffers, self._origins, self._offsets, w, out)
+        _sum_bilinear(self._buffers, self._origins + self.guard_px, self._offsets, w, out)
         return out
 
 
@@ -163,7 +192,7 @@ def _sum_bilinear(buffers, origins, offsets, weights, out):  # pragma: no cover 
 
 
 @numba.njit(cache=True, nogil=True)
-def _extend(buf, origin, axis, at_start, A, B, z):  # pragma: no cover - compiled
+def _extend(buf, origin, axis, at_start, A, B, stencil, z):  # pragma: no cover - compiled
     """Add one line beside the window of one layer (axis 0: a column, 1: a row) and move its origin."""
     w = B.shape[0]
     size = buf.shape[0]
@@ -175,16 +204,17 @@ def _extend(buf, origin, axis, at_start, A, B, z):  # pragma: no cover - compile
         origin[0] = m
         origin[1] = m
     x0, y0 = origin[0], origin[1]
-    stencil = np.empty(2 * w)
-    for k in range(2):
-        for i in range(w):
-            if axis == 0:
-                col = x0 + k if at_start else x0 + w - 1 - k
-                stencil[k * w + i] = buf[y0 + i, col]
-            else:
-                row = y0 + k if at_start else y0 + w - 1 - k
-                stencil[k * w + i] = buf[row, x0 + i]
-    new = A @ stencil + B @ z
+    values = np.empty(stencil.shape[0])
+    for s in range(stencil.shape[0]):
+        k = stencil[s, 0]
+        i = stencil[s, 1]
+        if axis == 0:
+            col = x0 + k if at_start else x0 + w - 1 - k
+            values[s] = buf[y0 + i, col]
+        else:
+            row = y0 + k if at_start else y0 + w - 1 - k
+            values[s] = buf[row, x0 + i]
+    new = A @ values + B @ z
     if axis == 0:
         col = x0 - 1 if at_start else x0 + w
         for i in range(w):
@@ -197,17 +227,17 @@ def _extend(buf, origin, axis, at_start, A, B, z):  # pragma: no cover - compile
 
 
 @numba.njit(cache=True, nogil=True)
-def _advance(buffers, origins, offsets, velocities, A, B, normals, used):  # pragma: no cover - compiled
+def _advance(buffers, origins, offsets, velocities, A, B, stencil, normals, used):  # pragma: no cover - compiled
     """Move every layer by its velocity, extending windows as the pupil crosses whole samples."""
     # Frozen flow phi(x, t) = phi0(x - v t): the pupil's sampling point moves by -v on the screen.
     for l in range(buffers.shape[0]):
         for axis in range(2):
             offsets[l, axis] -= velocities[l, axis]
             while offsets[l, axis] < 0.0:
-                _extend(buffers[l], origins[l], axis, True, A, B, normals[l, used[l]])
+                _extend(buffers[l], origins[l], axis, True, A, B, stencil, normals[l, used[l]])
                 used[l] += 1
                 offsets[l, axis] += 1.0
             while offsets[l, axis] >= 1.0:
-                _extend(buffers[l], origins[l], axis, False, A, B, normals[l, used[l]])
+                _extend(buffers[l], origins[l], axis, False, A, B, stencil, normals[l, used[l]])
                 used[l] += 1
                 offsets[l, axis] -= 1.0
