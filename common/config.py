@@ -100,8 +100,8 @@ class WFSConfig:
     """Model the EMCCD multiplication (excess noise factor sqrt(2))."""
     noise: bool = True
     """Photon and detector noise on (off for calibration checks)."""
-    calibration_amplitude_nm: float = 20.0
-    """Push-pull amplitude of each KL mode for the interaction matrix [nm rms]."""
+    calibration_amplitude_nm: float = 1.0
+    """Push-pull amplitude of each KL mode for the interaction matrix [nm rms] (small: the pyramid's linear regime)."""
 
     @property
     def wavelength_m(self) -> float:

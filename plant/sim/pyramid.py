@@ -8,9 +8,11 @@ and used the same way.
 
 - `GeometricPyramid` (fast): geometric optics. A ray with local tilt alpha on a pyramid modulated on
   a circle of radius R spends a fraction (1/pi) arccos(-alpha_x / R) of the modulation period on the
-  x+ side, so the local signal is (2/pi) arcsin(alpha_x / R), saturating at +-1 for |alpha_x| >= R:
-  the sensor's known saturation beyond the modulation. Evaluated per phase sample, then averaged
-  over each subaperture (so unresolved high-order residuals reduce the sensitivity, as on sky).
+  x+ side, so the signal is (2/pi) arcsin(alpha_x / R), saturating at +-1 for |alpha_x| >= R: the
+  sensor's known saturation beyond the modulation. alpha is each subaperture's mean gradient (what
+  its detector pixel integrates). Applying the arcsin per phase sample instead made the model
+  strongly non-linear for small high-order modes whose sample-scale gradients exceed R, where the
+  real (diffractive) sensor is linear: geometric optics does not hold at the sample scale.
 - `DiffractivePyramid`: Fourier optics. For each of K points on the modulation circle the pupil field
   is propagated to the focal plane (FFT), multiplied by the pyramid's four-facet phase mask and
   propagated back; the intensities are summed over the modulation. Monochromatic at the band centre.
@@ -181,20 +183,20 @@ def _asin(t, c):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, nogil=True, fastmath=True)
 def _geometric_quadrants(opd, wx, wy, scale, p, rows, cols, quarter_flux, coef, q):  # pragma: no cover - compiled
-    """Per-sample (2/pi) arcsin(clip(alpha / R)) of both gradients, averaged per valid subaperture,
-    turned into the four pupil images' light: f/4 (1 +- sx)(1 +- sy)."""
+    """(2/pi) arcsin(clip(alpha / R)) of each valid subaperture's mean gradients, turned into the four
+    pupil images' light: f/4 (1 +- sx)(1 +- sy)."""
     k = 2.0 / math.pi
     for s in range(rows.size):
         ax = 0.0
         ay = 0.0
         for i in range(rows[s] * p, rows[s] * p + p):
             for j in range(cols[s] * p, cols[s] * p + p):
-                if wx[i, j] > 0.0:
-                    ax += wx[i, j] * _asin(min(max((opd[i, j + 1] - opd[i, j]) * scale, -1.0), 1.0), coef)
+                if wx[i, j] > 0.0:  # (also keeps the last column/row from reading past the edge)
+                    ax += wx[i, j] * (opd[i, j + 1] - opd[i, j])
                 if wy[i, j] > 0.0:
-                    ay += wy[i, j] * _asin(min(max((opd[i + 1, j] - opd[i, j]) * scale, -1.0), 1.0), coef)
-        sx = k * ax
-        sy = k * ay
+                    ay += wy[i, j] * (opd[i + 1, j] - opd[i, j])
+        sx = k * _asin(min(max(ax * scale, -1.0), 1.0), coef)
+        sy = k * _asin(min(max(ay * scale, -1.0), 1.0), coef)
         f = quarter_flux[s]
         q[0, s] = f * (1 - sx) * (1 - sy)
         q[1, s] = f * (1 + sx) * (1 - sy)
