@@ -7,6 +7,8 @@ bus, internal integrator as safe mode), so both report the same numbers the same
 from __future__ import annotations
 
 import json
+import logging
+import threading
 import time
 from typing import Any
 
@@ -18,6 +20,8 @@ from po4ao.common.metrics import rms_over_time, second_half
 from po4ao.common.telemetry import TelemetryWriter
 
 from .sim.system import AOSystem, Frame
+
+log = logging.getLogger("po4ao.plant")
 
 
 class PlantLoop:
@@ -159,17 +163,26 @@ class PlantLoop:
         return out
 
 
-def run_standalone(cfg: config_mod.Config, frames: int, telemetry: TelemetryWriter | None = None, progress: bool = True) -> dict[str, Any]:
-    """Closed loop on the plant's internal integrator, no bus: `frames` frames from reset."""
+def run_standalone(
+    cfg: config_mod.Config,
+    frames: int,
+    telemetry: TelemetryWriter | None = None,
+    progress: bool = True,
+    stop: threading.Event | None = None,
+) -> dict[str, Any]:
+    """Closed loop on the plant's internal integrator, no bus: `frames` frames from reset (or until `stop`)."""
     from tqdm import tqdm
 
     loop = PlantLoop(AOSystem(cfg), frames=frames, telemetry=telemetry)
     loop.reset()
     with tqdm(total=frames, desc=f"{cfg.name} closed loop", unit="frame", disable=not progress, mininterval=0.5) as bar:
         for i in range(frames):
+            if stop is not None and stop.is_set():
+                log.warning("interrupted after %d frames", i)
+                break
             loop.advance(loop.internal_command())
             if i % 256 == 255:
                 bar.update(256)
                 bar.set_postfix(residual_nm=f"{loop.current.residual_nm:.0f}", refresh=False)
-        bar.update(frames % 256)
+        bar.update(loop.n_recorded - bar.n)
     return loop.finish()

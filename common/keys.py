@@ -1,0 +1,84 @@
+"""Every Zenoh key expression of a loop, built here and nowhere else (docs/protocol.md lists them).
+
+All keys live under ``po4ao/<loop>/``: the loop name isolates experiments sharing one network.
+"""
+
+from __future__ import annotations
+
+import re
+
+PREFIX = "po4ao"
+"""First chunk of every key."""
+SERVICES = ("plant", "actor", "learner")
+"""The services that publish status and hold a liveliness token."""
+MAX_LOOP_LEN = 64
+"""Longest accepted loop name [characters]."""
+
+_LOOP_RE = re.compile(r"[A-Za-z0-9_.\-]+")
+
+
+def check_loop(loop: object) -> str:
+    """Return `loop` if it is a valid loop name, else raise ValueError saying what is wrong.
+
+    A loop name is one key chunk of 1..64 characters from ``[A-Za-z0-9_.-]``, not ``.`` or ``..``
+    (loop names also name run folders on disk).
+    """
+    if not isinstance(loop, str):
+        raise ValueError(f"loop name must be a str, got {type(loop).__name__}")
+    if not loop:
+        raise ValueError("loop name is empty")
+    if len(loop) > MAX_LOOP_LEN:
+        raise ValueError(f"loop name is {len(loop)} characters long (at most {MAX_LOOP_LEN})")
+    if not _LOOP_RE.fullmatch(loop):
+        bad = sorted({c for c in loop if not _LOOP_RE.fullmatch(c)})
+        raise ValueError(f"loop name {loop!r} contains {''.join(bad)!r}; only letters, digits, '_', '.' and '-' are allowed")
+    if loop in (".", ".."):
+        raise ValueError(f"loop name {loop!r} is not allowed")
+    return loop
+
+
+def check_service(service: object) -> str:
+    """Return `service` if it is one of SERVICES, else raise ValueError."""
+    if service not in SERVICES:
+        raise ValueError(f"unknown service {service!r}; expected one of {', '.join(SERVICES)}")
+    return service  # type: ignore[return-value]
+
+
+class Keys:
+    """The key expressions of one loop."""
+
+    __slots__ = ("loop", "root", "obs", "cmd", "replay", "policy", "policy_latest", "calibration",
+                 "science", "alive_all", "everything")
+
+    def __init__(self, loop: str) -> None:
+        self.loop = check_loop(loop)
+        r = self.root = f"{PREFIX}/{loop}"
+        self.obs = f"{r}/plant/obs"
+        """Plant -> actor: one Obs per frame."""
+        self.cmd = f"{r}/actor/cmd"
+        """Actor -> plant: one Cmd per frame."""
+        self.replay = f"{r}/actor/replay"
+        """Actor -> learner: ReplayChunk, one per episode."""
+        self.policy = f"{r}/learner/policy"
+        """Learner -> actor: PolicyWeights, one per training cycle."""
+        self.policy_latest = f"{r}/learner/policy/latest"
+        """Learner's queryable: the latest PolicyWeights."""
+        self.calibration = f"{r}/plant/calibration"
+        """Plant's queryable: Calibration."""
+        self.science = f"{r}/plant/science"
+        """Plant -> anyone: decimated Science frames."""
+        self.alive_all = f"{r}/alive/*"
+        """Every service's liveliness token."""
+        self.everything = f"{r}/**"
+        """Every key of this loop."""
+
+    def status(self, service: str) -> str:
+        """Key of a service's Status messages."""
+        return f"{self.root}/{check_service(service)}/status"
+
+    def alive(self, service: str) -> str:
+        """Key of a service's liveliness token."""
+        return f"{self.root}/alive/{check_service(service)}"
+
+    def __repr__(self) -> str:
+        return f"Keys({self.loop!r})"

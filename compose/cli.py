@@ -1,0 +1,57 @@
+"""`po4ao`: the project's front door. Subcommands run the services and inspect configurations."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _scenarios(args: argparse.Namespace) -> int:
+    from po4ao.common import config
+
+    for name in config.scenario_names():
+        c = config.load(name)
+        print(f"{name:26s} V={c.star.magnitude:5.2f}  seeing {c.atmosphere.seeing_arcsec:.1f}\"  "
+              f"DM {c.dm.n_valid} act, {c.control.n_controlled_modes} modes  "
+              f"vibrations {c.vibration.frequencies_hz or '-'}")
+    return 0
+
+
+def _config(args: argparse.Namespace) -> int:
+    from po4ao.common import cli, config
+
+    try:
+        cfg = cli.config_from_args(args)
+    except config.ConfigError as exc:
+        print(f"po4ao config: {exc}", file=sys.stderr)
+        return 2
+    print(config.to_toml(cfg), end="")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from po4ao.common import cli
+
+    p = argparse.ArgumentParser(prog="po4ao", description="PO4AO: reinforcement-learning control for adaptive optics over Zenoh.")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub.add_parser("plant", help="the simulated AO plant (same as po4ao-plant; see po4ao plant --help)", add_help=False)
+    sub.add_parser("scenarios", help="list the scenario presets").set_defaults(func=_scenarios)
+    c = sub.add_parser("config", help="print the effective config of a scenario with overrides",
+                       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=cli.config_epilog())
+    cli.add_config_args(c)
+    c.set_defaults(func=_config)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "plant":
+        from po4ao.plant.service import main as plant_main
+
+        return plant_main(argv[1:])
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,372 @@
+"""`po4ao-plant`: the simulated telescope + SCAO system as a service (or a standalone closed loop).
+
+Over the bus, every frame the plant publishes `Obs` on `plant/obs` and takes the answering `Cmd` from
+`actor/cmd`:
+- lockstep (default): it waits for the command of frame t before stepping (deterministic for a seed);
+  no command within `plant.cmd_timeout_s` (or no live actor) and the internal integrator takes the
+  frame (safe mode), which it leaves as soon as an actor's command for the current frame arrives;
+- realtime: it ticks on the wall clock at `loop.loop_hz`; a command that misses its tick is a dropped
+  frame (the last command is held), and with no live actor the internal integrator takes over.
+Every Cmd is validated (schema, version, loop, shape, dtype, finite values, frame); a rejected one
+is counted by reason, logged, and never reaches the DM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from collections import Counter, deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from po4ao.common import cli
+from po4ao.common import config as config_mod
+from po4ao.common.keys import Keys
+from po4ao.common.messages import Calibration, Cmd, MessageError, Obs, Science, Status, decode, encode
+from po4ao.common.telemetry import TelemetryWriter
+
+from .runner import PlantLoop, run_standalone
+from .sim.system import AOSystem
+
+log = logging.getLogger("po4ao.plant")
+
+
+class Rejections:
+    """Counts rejected messages by reason and logs them without flooding the log."""
+
+    def __init__(self, what: str, first: int = 5, every: int = 1000):
+        self.what = what
+        self.by_reason: Counter[str] = Counter()
+        self._first, self._every = first, every
+
+    def add(self, reason: str, detail: str) -> None:
+        self.by_reason[reason] += 1
+        n = self.by_reason[reason]
+        if n <= self._first or n % self._every == 0:
+            log.warning("rejected %s (%s, #%d): %s", self.what, reason, n, detail)
+
+    @property
+    def total(self) -> int:
+        return sum(self.by_reason.values())
+
+
+class PlantService:
+    """The plant on the bus: publishes observations, applies validated commands, falls back to safe mode."""
+
+    def __init__(self, loop: PlantLoop, bus: Any, bus_cfg: config_mod.BusConfig, frames: int | None, wait_actor_s: float):
+        self.loop = loop
+        self.system = loop.system
+        self.cfg = loop.system.cfg
+        self.bus = bus
+        self.keys = Keys(bus_cfg.loop)
+        self.frames = frames
+        self.wait_actor_s = wait_actor_s
+        self.n_act = self.system.geometry.n_valid
+        self.stop = threading.Event()
+        self.rejected = Rejections("Cmd")
+        self.stale_cmds = 0
+        self.dropped_frames = 0
+        self.cmd_frames = 0
+        self.latency_us: deque[float] = deque(maxlen=50_000)
+        self.safe_mode = False
+        self.state = "starting"
+        self._actor_alive = threading.Event()
+        self._seq = {"obs": 0, "status": 0, "science": 0}
+        self._last_status = 0.0
+
+    # -- set-up ------------------------------------------------------------------------------------
+    def _calibration_payload(self) -> bytes:
+        cal = self.system.calibration
+        return encode(
+            Calibration(
+                loop=self.keys.loop,
+                mask=np.asarray(self.system.geometry.mask),
+                modal_basis=cal.modal_basis.astype(np.float32),
+                n_controlled=cal.n_controlled,
+                command_matrix=cal.command_matrix.astype(np.float32),
+                loop_hz=float(self.cfg.loop.loop_hz),
+                delay_frames=int(self.cfg.loop.delay_frames),
+                config_toml=config_mod.to_toml(self.cfg),
+            )
+        )
+
+    def _on_actor(self, key: str, alive: bool) -> None:
+        if alive:
+            self._actor_alive.set()
+            log.info("actor is alive (%s)", key)
+        else:
+            self._actor_alive.clear()
+            log.warning("actor's liveliness token is gone (%s)", key)
+
+    def run(self) -> dict[str, Any]:
+        k, bus = self.keys, self.bus
+        calibration = self._calibration_payload()
+        self._obs_pub = bus.publisher(k.obs, kind="latest")
+        self._status_pub = bus.publisher(k.status("plant"), kind="reliable")
+        self._science_pub = bus.publisher(k.science, kind="reliable")
+        self._cmd_sub = bus.subscribe(k.cmd, kind="latest", size=64)
+        bus.queryable(k.calibration, lambda _payload: calibration)
+        bus.watch_liveliness(k.alive("actor"), self._on_actor)
+        bus.liveliness_token(k.alive("plant"))
+        log.info("plant up: loop %r, %s mode, scenario %s, %d actuators, %d controlled modes",
+                 k.loop, self.cfg.plant.mode, self.cfg.name, self.n_act, self.system.calibration.n_controlled)
+        self.loop.reset()
+        if self.cfg.plant.mode == "lockstep":
+            self._wait_for_actor()
+            self.state = "running"
+            self._run_lockstep()
+        else:
+            self.state = "running"
+            self._run_realtime()
+        self.state = "stopped"
+        self._publish_status(force=True)
+        return self.summary()
+
+    def _wait_for_actor(self) -> None:
+        if self._actor_alive.is_set() or self.wait_actor_s <= 0:
+            return
+        log.info("lockstep: waiting up to %.0f s for an actor", self.wait_actor_s)
+        deadline = time.monotonic() + self.wait_actor_s
+        while not self.stop.is_set() and time.monotonic() < deadline:
+            if self._actor_alive.wait(0.2):
+                return
+            self._publish_status()
+        if not self._actor_alive.is_set():
+            log.warning("no actor after %.0f s: starting on the internal integrator (safe mode)", self.wait_actor_s)
+
+    # -- the loop ----------------------------------------------------------------------------------
+    def _done(self) -> bool:
+        return self.stop.is_set() or (self.frames is not None and self.loop.n_recorded >= self.frames)
+
+    def _publish_obs(self) -> int:
+        f = self.loop.current
+        t_ns = time.time_ns()
+        self._obs_pub.put(encode(Obs(loop=self.keys.loop, seq=self._seq["obs"], t_ns=t_ns, frame=f.frame,
+                                     obs=f.obs.astype(np.float32), residual_nm=float(f.residual_nm), safe_mode=self.safe_mode)))
+        self._seq["obs"] += 1
+        if f.psf is not None:
+            self._publish_science(f)
+        return time.perf_counter_ns()
+
+    def _publish_science(self, f) -> None:
+        sci = self.system.science
+        img = (sci.cut(f.psf) / sci.peak_dl).astype(np.float32)
+        self._science_pub.put(encode(Science(loop=self.keys.loop, seq=self._seq["science"], frame=f.frame,
+                                             strehl=float(sci.strehl(f.psf)), strehl_long=float(sci.strehl()), psf=img)))
+        self._seq["science"] += 1
+
+    def _take_cmd(self, frame: int, timeout_s: float) -> Cmd | None:
+        """The first valid Cmd for `frame` within `timeout_s`; everything else is counted and dropped."""
+        deadline = time.perf_counter() + timeout_s
+        while True:
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0:
+                return None
+            sample = self._cmd_sub.recv(timeout_s=min(remaining, 0.25))
+            if sample is None:
+                if self.stop.is_set():
+                    return None
+                continue
+            try:
+                cmd = decode(sample.payload, Cmd, loop=self.keys.loop, n_act=self.n_act)
+            except MessageError as exc:
+                self.rejected.add(exc.reason, str(exc))
+                continue
+            if cmd.frame < frame:
+                self.stale_cmds += 1  # an answer to an earlier frame: late, never applied out of order
+                continue
+            if cmd.frame > frame:
+                self.rejected.add("frame", f"Cmd for frame {cmd.frame} while frame {frame} is current")
+                continue
+            return cmd
+
+    def _set_safe_mode(self, on: bool, why: str = "") -> None:
+        if on != self.safe_mode:
+            self.safe_mode = on
+            self.state = "safe_mode" if on else "running"
+            if on:
+                log.warning("safe mode: internal integrator in the loop (%s)", why)
+            else:
+                log.info("actor commands again: leaving safe mode")
+            self._publish_status(force=True)
+
+    def _run_lockstep(self) -> None:
+        timeout = self.cfg.plant.cmd_timeout_s
+        period = 1.0 / self.cfg.loop.loop_hz
+        while not self._done():
+            frame = self.loop.current.frame
+            t_pub = self._publish_obs()
+            # In safe mode, or with no live actor, wait only a frame period: the loop never stalls.
+            wait = timeout if (self._actor_alive.is_set() and not self.safe_mode) else period
+            cmd = self._take_cmd(frame, wait)
+            if cmd is not None:
+                self.latency_us.append((time.perf_counter_ns() - t_pub) / 1e3)
+                self.cmd_frames += 1
+                self._set_safe_mode(False)
+                self.loop.advance(np.asarray(cmd.command, dtype=float))
+            else:
+                self._set_safe_mode(True, "no live actor" if not self._actor_alive.is_set() else f"no command within {wait:.3f} s")
+                self.loop.advance(self.loop.internal_command(), safe_mode=True)
+            self._publish_status()
+
+    def _run_realtime(self) -> None:
+        period = 1.0 / self.cfg.loop.loop_hz
+        next_tick = time.perf_counter()
+        held: np.ndarray | None = None
+        while not self._done():
+            frame = self.loop.current.frame
+            t_pub = self._publish_obs()
+            deadline = next_tick + period
+            cmd = self._take_cmd(frame, max(deadline - time.perf_counter(), 0.0))
+            if cmd is not None:
+                self.latency_us.append((time.perf_counter_ns() - t_pub) / 1e3)
+                self.cmd_frames += 1
+                self._set_safe_mode(False)
+                held = np.asarray(cmd.command, dtype=float)
+                command, safe = held, False
+            elif self._actor_alive.is_set() and held is not None:
+                self.dropped_frames += 1  # missed its tick: hold the last command
+                command, safe = held, False
+            else:
+                self._set_safe_mode(True, "no live actor")
+                command, safe = self.loop.internal_command(), True
+                held = None
+            # Apply at the tick, not before: the frame rate is the wall clock's.
+            while (now := time.perf_counter()) < deadline:
+                if deadline - now > 2e-4:
+                    time.sleep(deadline - now - 1e-4)
+            self.loop.advance(command, safe_mode=safe)
+            next_tick = deadline if time.perf_counter() - deadline < period else time.perf_counter()
+            self._publish_status()
+
+    # -- reporting -----------------------------------------------------------------------------------
+    def counters(self) -> dict[str, float]:
+        lat = np.asarray(self.latency_us) if self.latency_us else np.array([np.nan])
+        f = self.loop.current
+        c: dict[str, float] = {
+            "frames": self.loop.n_recorded,
+            "cmd_frames": self.cmd_frames,
+            "safe_mode_frames": self.loop.safe_mode_frames,
+            "dropped_frames": self.dropped_frames,
+            "stale_cmds": self.stale_cmds,
+            "rejected_cmds": self.rejected.total,
+            "residual_nm": float(f.residual_nm) if f is not None else 0.0,
+            "saturated_actuators": float(f.n_saturated) if f is not None else 0.0,
+        }
+        if self.latency_us:
+            c["latency_us_p50"] = float(np.percentile(lat, 50))
+            c["latency_us_p99"] = float(np.percentile(lat, 99))
+            c["latency_us_max"] = float(np.max(lat))
+        for reason, n in self.rejected.by_reason.items():
+            c[f"rejected_{reason}"] = n
+        return c
+
+    def _publish_status(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - self._last_status < self.cfg.plant.status_period_s:
+            return
+        self._last_status = now
+        msg = Status(loop=self.keys.loop, seq=self._seq["status"], service="plant", state=self.state,
+                     counters=self.counters(), message=f"{self.cfg.name}, {self.cfg.plant.mode}")
+        self._status_pub.put(encode(msg))
+        self._seq["status"] += 1
+
+    def summary(self) -> dict[str, Any]:
+        out = self.loop.finish()
+        out.update({k: v for k, v in self.counters().items() if k not in ("residual_nm", "saturated_actuators")})
+        out["mode"] = self.cfg.plant.mode
+        out["loop"] = self.keys.loop
+        return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="po4ao-plant",
+        description="The simulated telescope + single-conjugate AO system (PAPYRUS by default): "
+        "publishes observations and applies commands over Zenoh, or runs its own integrator (--standalone).",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=cli.config_epilog(),
+    )
+    cli.add_config_args(p)
+    cli.add_bus_args(p)
+    g = p.add_argument_group("run")
+    g.add_argument("--standalone", action="store_true", help="closed loop on the internal integrator, no bus at all")
+    g.add_argument("--frames", type=int, default=None, metavar="N", help="stop after N frames (default: standalone 10000, service: run until stopped)")
+    g.add_argument("--realtime", action="store_true", help="tick on the wall clock (same as --set plant.mode=realtime)")
+    g.add_argument("--wait-actor", type=float, default=60.0, metavar="S", help="lockstep: wait up to S seconds for a live actor before frame 0 (default 60)")
+    g.add_argument("--out", type=Path, default=None, metavar="DIR", help="write config.toml, summary.json and telemetry.h5 into DIR")
+    g.add_argument("--summary-json", type=Path, default=None, metavar="PATH", help="write the run's summary (residual, Strehl, ...) as JSON")
+    g.add_argument("--telemetry", type=Path, default=None, metavar="PATH", help="write per-frame telemetry (HDF5)")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    cli.add_log_args(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    cli.setup_logging(args.log_level, "plant")
+    try:
+        cfg = cli.config_from_args(args)
+        if args.realtime:
+            cfg.plant.mode = "realtime"
+    except config_mod.ConfigError as exc:
+        print(f"po4ao-plant: {exc}", file=sys.stderr)
+        return 2
+    if args.print_config:
+        print(config_mod.to_toml(cfg), end="")
+        return 0
+    summary_path = args.summary_json or (args.out / "summary.json" if args.out else None)
+    telemetry_path = args.telemetry or (args.out / "telemetry.h5" if args.out else None)
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "config.toml").write_text(config_mod.to_toml(cfg))
+    elif summary_path:
+        summary_path.parent.mkdir(parents=True, exist_ok=True)
+        summary_path.with_suffix(".config.toml").write_text(config_mod.to_toml(cfg))
+
+    telemetry = TelemetryWriter(telemetry_path, {"config_toml": config_mod.to_toml(cfg)}) if telemetry_path else None
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        if args.standalone:
+            summary = run_standalone(cfg, args.frames or 10_000, telemetry, progress=not args.no_progress, stop=stop)
+        else:
+            summary = _service(cfg, cli.bus_config_from_args(args), args.frames, args.wait_actor, telemetry, stop)
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        if telemetry is not None:
+            telemetry.close()
+    print(f"{summary['scenario']}: {summary['frames']} frames at {summary['frames_per_s']:.0f} frames/s, "
+          f"residual {summary['residual_nm_rms']:.1f} nm rms (open loop {summary['open_loop_nm_rms']:.1f}, "
+          f"oracle {summary['oracle_nm_rms']:.1f}), Strehl at {cfg.science.wavelength_nm:.0f} nm "
+          f"{summary['strehl_1450']:.3f}, saturation {summary['saturation_fraction']:.2%}")
+    if summary_path:
+        summary_path.parent.mkdir(parents=True, exist_ok=True)
+        summary_path.write_text(json.dumps(summary, indent=2) + "\n")
+        log.info("summary written to %s", summary_path)
+    return 0
+
+
+def _service(cfg, bus_cfg, frames: int | None, wait_actor_s: float, telemetry, stop: threading.Event) -> dict[str, Any]:
+    from po4ao.common.bus import Bus
+
+    system = AOSystem(cfg)
+    with Bus(bus_cfg, role="plant") as bus:
+        service = PlantService(PlantLoop(system, frames=frames, telemetry=telemetry), bus, bus_cfg, frames, wait_actor_s)
+        service.stop = stop
+        return service.run()
+
+
+__all__ = ["PlantService", "main", "build_parser", "run_standalone"]
