@@ -163,8 +163,8 @@ class ScienceConfig:
 
     wavelength_nm: float = 1450.0
     """Science wavelength [nm]."""
-    padding: int = 4
-    """FFT zero-padding factor: PSF sampling is lambda / (padding D) [-]."""
+    padding: int = 2
+    """FFT zero-padding factor: PSF sampling is lambda / (padding D) [-] (2: Nyquist)."""
     decimation: int = 10
     """Compute a science PSF every this many frames [frames]."""
 

@@ -35,10 +35,10 @@ class ScienceCamera:
     def psf(self, opd: np.ndarray) -> np.ndarray:
         """Instantaneous PSF of an optical path map [m], centred, summing to 1."""
         n = self.pupil.n_px
-        self._field[:n, :n] = self._amp * np.exp((2j * math.pi / self.wavelength_m) * opd)
-        f = scipy.fft.fft2(self._field, workers=1)
+        self._field[:n, :n] = self._amp * np.exp((2j * math.pi / self.wavelength_m) * opd.astype(np.float32))
+        f = scipy.fft.fft2(self._field, workers=1, overwrite_x=False)
         img = scipy.fft.fftshift(f.real**2 + f.imag**2)
-        return img / img.sum()
+        return img / img.sum(dtype=np.float64)
 
     def expose(self, opd: np.ndarray) -> np.ndarray:
         """Take one PSF and add it to the long exposure; returns the PSF."""
