@@ -103,3 +103,32 @@ def test_plant_without_actor_runs_its_integrator_in_safe_mode(services, client_b
     summary = json.loads((tmp_path / "s.json").read_text())
     assert summary["safe_mode_frames"] == 200 and summary["residual_nm_rms"] < 0.5 * summary["open_loop_nm_rms"]
     assert "safe mode" in plant.output()
+
+
+def test_realtime_plant_ticks_on_the_clock_and_reports_drops_and_latency(services, client_bus, loop_name, plant_endpoint, tmp_path):
+    """Realtime at 500 Hz with a test peer answering every Obs: every tick is accounted for (actor
+    command, held command = dropped, or safe mode) and the obs -> cmd latency is reported."""
+    frames = 1000
+    bus = client_bus("actor")
+    k = Keys(loop_name)
+    obs_sub = bus.subscribe(k.obs, kind="latest", size=4)
+    cmd_pub = bus.publisher(k.cmd, kind="latest")
+    bus.liveliness_token(k.alive("actor"))
+    plant = services("plant", ["po4ao-plant", "--scenario", "tiny", "--realtime", "--loop", loop_name, "--listen", plant_endpoint,
+                               "--frames", str(frames), "--summary-json", str(tmp_path / "s.json")])
+    assert bus.wait_alive(k.alive("plant"), timeout_s=60), plant.output()
+    integ = Integrator(69, 0.4, 0.99)
+    while plant.proc.poll() is None:
+        sample = obs_sub.recv(timeout_s=0.5)
+        if sample is None:
+            continue
+        obs = m.decode(sample.payload, m.Obs, loop=loop_name, n_act=69)
+        v = integ.step(np.asarray(obs.obs, float))
+        cmd_pub.put(m.encode(m.Cmd(loop=loop_name, frame=obs.frame, command=v.astype(np.float32), policy_version=0, controller="integrator")))
+    assert plant.wait(30) == 0, plant.output()
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["frames"] == frames and s["mode"] == "realtime"
+    assert s["cmd_frames"] + s["dropped_frames"] + s["safe_mode_frames"] == frames
+    assert s["cmd_frames"] > frames // 2
+    assert 0 < s["latency_us_p50"] <= s["latency_us_p99"] < 2000  # answered within the 2 ms tick
+    assert s["frames_per_s"] < 600  # paced by the 500 Hz clock, not free-running (tiny simulates ~4000 frames/s)
