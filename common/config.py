@@ -184,6 +184,52 @@ class PlantConfig:
 
 
 @dataclass
+class PO4AOConfig:
+    """PO4AO's hyperparameters: one set for every scenario (the paper's turnkey claim)."""
+
+    episode_frames: int = 1000
+    """Frames per episode: the actor takes new weights and ships replay only at episode ends [frames]."""
+    warmup_episodes: int = 20
+    """Integrator + exploration-noise episodes before the first policy [episodes]."""
+    warmup_noise: float = 0.05
+    """Largest exploration-noise rms per actuator, as a fraction of the full stroke (2 command units) [-]."""
+    history: int = 16
+    """Past observations and actions in the state, k [frames] (paper 64; CPU preset 16)."""
+    filters: int = 32
+    """Convolution filters per layer, F [-] (paper 64; CPU preset 32)."""
+    ensemble: int = 1
+    """Dynamics-model ensemble members, E [-] (paper 5; CPU preset 1)."""
+    horizon: int = 4
+    """Planning horizon H of the policy rollouts [frames]."""
+    action_penalty: float = 0.01
+    """lambda in the policy loss sum(mean(o^2) + lambda mean(a^2)) (normalised units) [-]."""
+    action_clip: float = 3.0
+    """Policy output clip a_max, in warm-up action standard deviations [-]."""
+    learning_rate: float = 2e-3
+    """Adam learning rate of both models [-]."""
+    grad_clip: float = 1.0
+    """Gradient-norm clip [-]."""
+    batch_size: int = 32
+    """Windows per gradient step [-]."""
+    dynamics_steps: int = 20
+    """Dynamics gradient steps per training cycle [-]."""
+    policy_steps: int = 10
+    """Policy gradient steps per training cycle [-]."""
+    pretrain_cycles: int = 30
+    """Training cycles right after warm-up, before the first policy is published [-]."""
+    warmup_share: float = 0.25
+    """Share of each batch drawn from the warm-up buffer once policy data exists [-]."""
+    replay_episodes: int = 200
+    """Policy episodes kept in the replay (oldest dropped first) [episodes]."""
+    guard_factor: float = 5.0
+    """Divergence guard: integrator for the rest of the episode when obs power exceeds this x warm-up power [-]."""
+    guard_frames: int = 5
+    """... for this many consecutive frames [frames]."""
+    seed: int = 0
+    """Seed of network initialisation, sampling and exploration noise [-]."""
+
+
+@dataclass
 class Config:
     """One experiment: the plant's physics and the loop's settings."""
 
@@ -199,6 +245,7 @@ class Config:
     control: ControlConfig = field(default_factory=ControlConfig)
     science: ScienceConfig = field(default_factory=ScienceConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)
+    po4ao: PO4AOConfig = field(default_factory=PO4AOConfig)
 
     def validate(self) -> "Config":
         """Raise ConfigError on inconsistent values; return self."""

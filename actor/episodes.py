@@ -1,0 +1,154 @@
+"""The actor's episode runner: warm-up protocol, PO4AO, the divergence guard, episode records.
+
+- warm-up (the first `warmup_episodes` episodes): integrator + exploration noise projected on the
+  controlled modes (F N(0, sigma^2 I)), sigma falling linearly from sigma_max (warmup_noise x full
+  stroke of 2 command units) in the first episode to 0 after the last;
+- policy: a_t = pi_theta(s_t) once weights exist (the integrator until then), new weights taken only
+  at episode boundaries, only if newer and of the same architecture;
+- guard: when the observation power exceeds guard_factor x the last warm-up episode's for
+  guard_frames consecutive frames, the integrator runs the rest of the episode (recording goes on:
+  those frames teach the model) and the policy is tried again next episode;
+- every episode becomes one record (obs, applied actions), shipped by the service as a ReplayChunk.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from po4ao.common.config import Config
+from po4ao.common.networks import make_arch, modal_filter, same_architecture
+
+from .controllers import IntegratorController, PO4AOController
+
+FULL_STROKE = 2.0
+"""Commands span [-1, 1]."""
+
+
+@dataclass
+class EpisodeRecord:
+    episode: int
+    first_frame: int
+    obs: np.ndarray
+    actions: np.ndarray
+    warmup: bool
+    policy_version: int
+    guard_fired: bool
+    controller: str
+
+
+class EpisodeRunner:
+    def __init__(self, cfg: Config, mask: np.ndarray, modal_basis: np.ndarray, n_controlled: int):
+        hp = cfg.po4ao
+        self.hp = hp
+        self.leak = cfg.control.leak
+        self.n_act = int(np.asarray(mask).sum())
+        self.arch = make_arch(mask, hp.history, hp.filters, hp.action_clip)
+        self.filter = modal_filter(modal_basis, n_controlled)
+        self.integrator = IntegratorController(cfg.control.gain)
+        self.po4ao = PO4AOController(self.arch)
+        self.rng = np.random.default_rng(hp.seed + 1)
+        T = hp.episode_frames
+        self._obs = np.zeros((T, self.n_act), np.float32)
+        self._act = np.zeros((T, self.n_act), np.float32)
+        self.command = np.zeros(self.n_act)
+        self.episode = 0
+        self.frame = 0
+        self._t = 0
+        self._first_frame = 0
+        self._pending: tuple[dict, dict, int] | None = None
+        self._finished: EpisodeRecord | None = None
+        self.guard_events = 0
+        self.reference_power: float | None = None
+        self._start_episode()
+
+    # -- state ---------------------------------------------------------------------------------------
+    @property
+    def phase(self) -> str:
+        return "warmup" if self.episode < self.hp.warmup_episodes else "policy"
+
+    @property
+    def policy_version(self) -> int:
+        return self.po4ao.version
+
+    @property
+    def controller(self) -> str:
+        if self.phase == "policy" and self.po4ao.policy is not None and not self._guarded:
+            return self.po4ao.name
+        return self.integrator.name
+
+    def noise_sigma(self, episode: int) -> float:
+        """Exploration-noise rms per actuator in warm-up episode `episode` [command units]."""
+        n = self.hp.warmup_episodes
+        return self.hp.warmup_noise * FULL_STROKE * max(0.0, 1.0 - episode / n) if episode < n else 0.0
+
+    def _start_episode(self) -> None:
+        if self._pending is not None:
+            arch, tensors, version = self._pending
+            self._pending = None
+            self.po4ao.load(arch, tensors, version)
+        self._t = 0
+        self._guarded = False
+        self._over = 0
+        self._sigma = self.noise_sigma(self.episode)
+        self._use_policy = self.phase == "policy" and self.po4ao.policy is not None
+
+    # -- the hot path --------------------------------------------------------------------------------
+    def step(self, obs: np.ndarray) -> np.ndarray:
+        """o_t -> v_t (full DM command)."""
+        self.po4ao.push_obs(obs)
+        if self._use_policy and not self._guarded:
+            a = self.po4ao.step(obs)
+            if self.reference_power is not None:
+                self._guard(obs)
+        else:
+            a = self.integrator.step(obs)
+            if self._sigma > 0:
+                a = a + self.filter @ (self._sigma * self.rng.standard_normal(self.n_act))
+        v = self.leak * self.command + a
+        np.clip(v, -1.0, 1.0, out=v)
+        applied = v - self.leak * self.command  # what the DM will really do (after the clamp)
+        self.command = v
+        self.po4ao.push_action(applied)
+        self._obs[self._t] = obs
+        self._act[self._t] = applied
+        self._t += 1
+        self.frame += 1
+        if self._t == self.hp.episode_frames:
+            self._close_episode()
+        return v
+
+    def _guard(self, obs: np.ndarray) -> None:
+        power = float(obs @ obs) / self.n_act
+        self._over = self._over + 1 if power > self.hp.guard_factor * self.reference_power else 0
+        if self._over >= self.hp.guard_frames:
+            self._guarded = True  # integrator for the rest of the episode
+            self.guard_events += 1
+
+    def _close_episode(self) -> None:
+        warm = self.phase == "warmup"
+        if warm and self.episode == self.hp.warmup_episodes - 1:
+            self.reference_power = float(np.mean(self._obs.astype(float) ** 2))  # the last, quietest warm-up episode
+        self._finished = EpisodeRecord(
+            episode=self.episode, first_frame=self._first_frame, obs=self._obs.copy(), actions=self._act.copy(),
+            warmup=warm, policy_version=self.po4ao.version if self._use_policy else 0,
+            guard_fired=self._guarded, controller=self.po4ao.name if self._use_policy else self.integrator.name,
+        )
+        self.episode += 1
+        self._first_frame = self.frame
+        self._start_episode()
+
+    # -- off the hot path ---------------------------------------------------------------------------
+    def take_finished(self) -> EpisodeRecord | None:
+        rec, self._finished = self._finished, None
+        return rec
+
+    def offer_weights(self, arch: dict[str, Any], tensors: dict[str, np.ndarray], version: int) -> bool:
+        """Keep newer weights of the same architecture for the next episode boundary."""
+        newest = max(self.po4ao.version, self._pending[2] if self._pending else 0)
+        if version <= newest or not same_architecture(arch, self.arch):
+            return False
+        self._pending = (arch, tensors, version)
+        return True

@@ -1,0 +1,124 @@
+"""PO4AO's networks, built from the architecture config that travels with the weights.
+
+Both services build them: the actor runs the policy, the learner trains policy and dynamics.
+
+State s_t (2k channels on the DM grid, outside-pupil cells zero), in units normalised by the
+warm-up standard deviations:  [o_t, o_(t-1), ..., o_(t-k+1), a_(t-1), ..., a_(t-k)].
+
+- Policy: 3 conv layers 3x3 (F filters, leaky ReLU), output soft-clipped to +-a_max
+  (a_max tanh(y / a_max)), then the modal filter F = M M^+ on the valid actuators, which keeps the
+  action in the span of the controlled KL modes.
+- Dynamics: an ensemble of E networks of the same kind with the candidate action a_t as one more
+  input channel, predicting o_(t+1) as o_t plus a learned increment.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+ARCH_KEYS = ("kind", "n_across", "n_act", "history", "filters", "action_clip")
+"""What must match for weights to be loadable into a policy (checked by `same_architecture`)."""
+
+
+def modal_filter(modal_basis: np.ndarray, n_controlled: int) -> np.ndarray:
+    """F = M M^+ (n_act, n_act): the projector onto the span of the first n_controlled modes."""
+    M = np.asarray(modal_basis, dtype=float)[:, :n_controlled]
+    return M @ np.linalg.pinv(M)
+
+
+def make_arch(mask: np.ndarray, history: int, filters: int, action_clip: float) -> dict[str, Any]:
+    """The policy's architecture config (a plain msgpack-able dict)."""
+    mask = np.asarray(mask, dtype=bool)
+    return {
+        "kind": "po4ao-policy/1",
+        "n_across": int(mask.shape[0]),
+        "n_act": int(mask.sum()),
+        "history": int(history),
+        "filters": int(filters),
+        "action_clip": float(action_clip),
+        "mask_index": [int(i) for i in np.flatnonzero(mask)],
+    }
+
+
+def same_architecture(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """True when weights made for `a` load into a network built for `b`."""
+    return all(a.get(k) == b.get(k) for k in ARCH_KEYS) and list(a.get("mask_index", [])) == list(b.get("mask_index", []))
+
+
+def _conv_stack(c_in: int, filters: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(c_in, filters, 3, padding=1),
+        nn.LeakyReLU(0.01),
+        nn.Conv2d(filters, filters, 3, padding=1),
+        nn.LeakyReLU(0.01),
+        nn.Conv2d(filters, 1, 3, padding=1),
+    )
+
+
+class Policy(nn.Module):
+    """pi_theta: normalised state (B, 2k, n, n) -> normalised action (B, n_act) in the controlled modes."""
+
+    def __init__(self, arch: dict[str, Any], modal_filter: np.ndarray | torch.Tensor):
+        super().__init__()
+        self.arch = dict(arch)
+        k, f = arch["history"], arch["filters"]
+        self.net = _conv_stack(2 * k, f)
+        self.a_max = float(arch["action_clip"])
+        self.register_buffer("index", torch.as_tensor(arch["mask_index"], dtype=torch.long))
+        self.register_buffer("modal_filter_t", torch.tensor(np.asarray(modal_filter, dtype=np.float32)).T.contiguous())
+        self.register_buffer("obs_scale", torch.ones(()))
+        self.register_buffer("act_scale", torch.ones(()))
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        y = self.net(state).flatten(1)[:, self.index]
+        y = self.a_max * torch.tanh(y / self.a_max)
+        return y @ self.modal_filter_t
+
+
+class Dynamics(nn.Module):
+    """p_omega: (normalised state, normalised action (B, n_act)) -> predicted o_(t+1), (E, B, n_act)."""
+
+    def __init__(self, arch: dict[str, Any], ensemble: int):
+        super().__init__()
+        k, f = arch["history"], arch["filters"]
+        self.n_across = arch["n_across"]
+        self.members = nn.ModuleList([_conv_stack(2 * k + 1, f) for _ in range(ensemble)])
+        self.register_buffer("index", torch.as_tensor(arch["mask_index"], dtype=torch.long))
+
+    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([state, to_grid(action, self.index, self.n_across).unsqueeze(1)], dim=1)
+        o_t = state[:, 0].flatten(1)[:, self.index]
+        return torch.stack([o_t + m(x).flatten(1)[:, self.index] for m in self.members])
+
+
+def to_grid(values: torch.Tensor, index: torch.Tensor, n_across: int) -> torch.Tensor:
+    """(..., n_act) -> (..., n, n) with zeros outside the valid actuators."""
+    out = values.new_zeros(values.shape[:-1] + (n_across * n_across,))
+    out[..., index] = values
+    return out.reshape(values.shape[:-1] + (n_across, n_across))
+
+
+def policy_tensors(policy: Policy) -> dict[str, np.ndarray]:
+    """The policy's parameters and buffers as named float32 arrays (what PolicyWeights carries)."""
+    return {k: v.detach().cpu().to(torch.float32).numpy() for k, v in policy.state_dict().items() if k != "index"}
+
+
+def load_policy(arch: dict[str, Any], tensors: dict[str, np.ndarray]) -> Policy:
+    """Build a policy from an architecture config and named arrays (raises ValueError on a mismatch)."""
+    n_act = arch["n_act"]
+    if "modal_filter_t" not in tensors or tuple(tensors["modal_filter_t"].shape) != (n_act, n_act):
+        raise ValueError("policy weights lack a (n_act, n_act) modal filter")
+    policy = Policy(arch, np.asarray(tensors["modal_filter_t"]).T)
+    state = {k: torch.as_tensor(np.array(v)) for k, v in tensors.items()}
+    state["index"] = policy.index
+    try:
+        missing, unexpected = policy.load_state_dict(state, strict=False)
+    except RuntimeError as exc:  # shape mismatches
+        raise ValueError(f"policy weights do not match the architecture: {exc}") from None
+    if missing or unexpected:
+        raise ValueError(f"policy weights do not match the architecture (missing {missing}, unexpected {unexpected})")
+    return policy

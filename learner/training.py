@@ -1,0 +1,169 @@
+"""PO4AO training, top to bottom: replay -> dynamics ensemble (MSE) -> policy (H-step model rollouts).
+
+Windows are k + 2 consecutive frames t-k .. t+1 of one episode: the state s_t needs o_(t-k+1..t) and
+a_(t-k..t-1); the dynamics also needs the candidate a_t and the target o_(t+1).
+
+- dynamics: minimise mean (p_omega(s_t, a_t) - o_(t+1))^2 over every ensemble member;
+- policy: from sampled s_t, roll the policy and the frozen dynamics (ensemble mean) H steps and
+  minimise sum_h mean(o~_(t+h+1)^2) + lambda mean(a_(t+h)^2); backpropagate through the dynamics;
+- everything in units normalised by the warm-up standard deviations of o and a (fixed once warm-up
+  ends; they travel with the policy weights);
+- Adam, gradient-norm clipping; the first cycle after warm-up pre-trains for `pretrain_cycles` cycles.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from po4ao.common.config import PO4AOConfig
+from po4ao.common.networks import Dynamics, Policy, make_arch, modal_filter, policy_tensors, to_grid
+
+from .replay import Replay
+
+
+class Trainer:
+    def __init__(
+        self,
+        hp: PO4AOConfig,
+        mask: np.ndarray,
+        modal_basis: np.ndarray,
+        n_controlled: int,
+        leak: float,
+        device: str = "cpu",
+        seed: int | None = None,
+    ):
+        self.hp = hp
+        self.leak = leak
+        self.device = torch.device(device)
+        seed = hp.seed if seed is None else seed
+        torch.manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+        self.arch = make_arch(mask, hp.history, hp.filters, hp.action_clip)
+        self.policy = Policy(self.arch, modal_filter(modal_basis, n_controlled)).to(self.device)
+        self.dynamics = Dynamics(self.arch, hp.ensemble).to(self.device)
+        self.policy_opt = torch.optim.Adam(self.policy.parameters(), lr=hp.learning_rate)
+        self.dynamics_opt = torch.optim.Adam(self.dynamics.parameters(), lr=hp.learning_rate)
+        self.replay = Replay(hp.replay_episodes)
+        self.version = 0
+        self.pretrained = False
+        self._index = self.policy.index
+        self._n = self.arch["n_across"]
+
+    # -- data --------------------------------------------------------------------------------------
+    def add_episode(self, obs: np.ndarray, actions: np.ndarray, warmup: bool) -> None:
+        self.replay.add(obs, actions, warmup)
+
+    @property
+    def warmup_done(self) -> bool:
+        return len(self.replay.warmup) >= self.hp.warmup_episodes
+
+    def _set_scales(self) -> None:
+        obs = np.concatenate([o for o, _ in self.replay.warmup])
+        act = np.concatenate([a for _, a in self.replay.warmup])
+        self.policy.obs_scale.fill_(float(obs.std()) or 1.0)
+        self.policy.act_scale.fill_(float(act.std()) or 1.0)
+
+    def _batch(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(state s_t, action a_t, target o_(t+1)), normalised, from windows of k + 2 frames."""
+        k = self.hp.history
+        o, a = self.replay.sample(self.hp.batch_size, k + 2, self.rng, self.hp.warmup_share)
+        o = torch.as_tensor(o, device=self.device) / self.policy.obs_scale
+        a = torch.as_tensor(a, device=self.device) / self.policy.act_scale
+        og = to_grid(o, self._index, self._n)
+        ag = to_grid(a, self._index, self._n)
+        state = torch.cat([og[:, 1 : k + 1].flip(1), ag[:, 0:k].flip(1)], dim=1)
+        return state, a[:, k], o[:, k + 1]
+
+    # -- the two losses ------------------------------------------------------------------------------
+    def _dynamics_step(self) -> float:
+        state, action, target = self._batch()
+        loss = ((self.dynamics(state, action) - target) ** 2).mean()
+        self.dynamics_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.dynamics.parameters(), self.hp.grad_clip)
+        self.dynamics_opt.step()
+        return float(loss.detach())
+
+    def rollout_loss(self, state: torch.Tensor) -> torch.Tensor:
+        """sum over the horizon of mean(o~^2) + lambda mean(a^2), next state = ensemble mean."""
+        k, lam = self.hp.history, self.hp.action_penalty
+        loss = state.new_zeros(())
+        for _ in range(self.hp.horizon):
+            a = self.policy(state)
+            o_next = self.dynamics(state, a).mean(0)
+            loss = loss + (o_next**2).mean() + lam * (a**2).mean()
+            state = torch.cat(
+                [to_grid(o_next, self._index, self._n).unsqueeze(1), state[:, : k - 1],
+                 to_grid(a, self._index, self._n).unsqueeze(1), state[:, k : 2 * k - 1]],
+                dim=1,
+            )
+        return loss
+
+    def _policy_step(self) -> float:
+        state, _, _ = self._batch()
+        self.dynamics.requires_grad_(False)  # frozen: gradients flow through it into theta only
+        try:
+            loss = self.rollout_loss(state)
+            self.policy_opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.hp.grad_clip)
+            self.policy_opt.step()
+        finally:
+            self.dynamics.requires_grad_(True)
+        return float(loss.detach())
+
+    # -- a cycle -------------------------------------------------------------------------------------
+    def train_cycle(self) -> dict[str, float]:
+        """One training cycle (the first after warm-up pre-trains); the policy version increases."""
+        if not self.warmup_done:
+            raise RuntimeError(f"warm-up not done: {len(self.replay.warmup)} of {self.hp.warmup_episodes} episodes")
+        t0 = time.perf_counter()
+        cycles = 1
+        if not self.pretrained:
+            self._set_scales()
+            cycles = max(1, self.hp.pretrain_cycles)
+            self.pretrained = True
+        d_losses, p_losses = [], []
+        for _ in range(cycles):
+            d_losses += [self._dynamics_step() for _ in range(self.hp.dynamics_steps)]
+            p_losses += [self._policy_step() for _ in range(self.hp.policy_steps)]
+        self.version += 1
+        return {
+            "dynamics_loss": float(np.mean(d_losses[-self.hp.dynamics_steps:])),
+            "policy_loss": float(np.mean(p_losses[-self.hp.policy_steps:])),
+            "cycle_s": time.perf_counter() - t0,
+            "replay_frames": float(self.replay.n_frames),
+            "version": float(self.version),
+        }
+
+    def policy_message(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        """(arch, tensors) for a PolicyWeights message."""
+        return dict(self.arch), policy_tensors(self.policy)
+
+    # -- checkpoints (the learner's own files; never from the network) --------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "policy": self.policy.state_dict(),
+            "dynamics": self.dynamics.state_dict(),
+            "policy_opt": self.policy_opt.state_dict(),
+            "dynamics_opt": self.dynamics_opt.state_dict(),
+            "replay": self.replay.state_dict(),
+            "version": self.version,
+            "pretrained": self.pretrained,
+            "rng": self.rng.bit_generator.state,
+            "arch": dict(self.arch),
+        }
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        self.policy.load_state_dict(d["policy"])
+        self.dynamics.load_state_dict(d["dynamics"])
+        self.policy_opt.load_state_dict(d["policy_opt"])
+        self.dynamics_opt.load_state_dict(d["dynamics_opt"])
+        self.replay.load_state_dict(d["replay"])
+        self.version = int(d["version"])
+        self.pretrained = bool(d["pretrained"])
+        self.rng.bit_generator.state = d["rng"]

@@ -1,0 +1,187 @@
+"""PO4AO's algorithm against systems whose answer is known (no Zenoh: the fake bus where a bus is needed)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from po4ao.actor.episodes import EpisodeRunner
+from po4ao.common import config
+from po4ao.common import messages as m
+from po4ao.common.fakebus import FakeBus, FakeNetwork
+from po4ao.common.keys import Keys
+from po4ao.common.networks import Policy, make_arch, modal_filter
+from po4ao.learner.replay import Replay
+from po4ao.learner.training import Trainer
+
+N = 5  # a 5x5 DM, all cells valid
+MASK = np.ones((N, N), bool)
+N_ACT = N * N
+
+
+def _basis(n_controlled: int, seed: int = 0) -> np.ndarray:
+    q, _ = np.linalg.qr(np.random.default_rng(seed).standard_normal((N_ACT, N_ACT)))
+    return q
+
+
+def test_modal_filter_is_a_projector_onto_the_controlled_modes():
+    B = _basis(18)
+    F = modal_filter(B, 18)
+    M = B[:, :18]
+    np.testing.assert_allclose(F @ F, F, atol=1e-10)
+    np.testing.assert_allclose(F @ M, M, atol=1e-10)
+    np.testing.assert_allclose(F @ B[:, 18:], 0.0, atol=1e-10)
+    # the policy's output lies in that span whatever its weights
+    pol = Policy(make_arch(MASK, 4, 8, 3.0), F)
+    a = pol(torch.randn(7, 8, N, N)).detach().numpy().astype(float)
+    np.testing.assert_allclose(a @ F.T, a, atol=1e-5)
+
+
+def test_replay_windows_never_cross_episode_boundaries_and_respect_the_warmup_share():
+    r = Replay(10)
+    rng = np.random.default_rng(0)
+    for e in range(3):  # frame values encode (episode, t) so a crossing window is visible
+        t = np.arange(50, dtype=np.float32)
+        r.add(np.tile((1000 * e + t)[:, None], (1, 4)), np.zeros((50, 4)), warmup=True)
+    for e in range(3, 8):
+        t = np.arange(37, dtype=np.float32)
+        r.add(np.tile((1000 * e + t)[:, None], (1, 4)), np.zeros((37, 4)), warmup=False)
+    obs, _ = r.sample(4000, 12, rng, warmup_share=0.25)
+    frames = obs[:, :, 0]
+    assert np.all(np.diff(frames, axis=1) == 1)  # consecutive frames of one episode, always
+    episode = frames[:, 0] // 1000
+    assert np.mean(episode < 3) == pytest.approx(0.25, abs=1e-9)  # exactly round(B * share) per batch
+    # every valid start is reachable, none past the end
+    assert frames[:, -1].min() >= 11 and (frames % 1000).max() <= 49
+
+
+class DelayedLinearSystem:
+    """o_t = d_t + v_(t-d) + noise: the DM command cancels the disturbance d_t after d frames.
+
+    d_t: a sinusoid (period 12 frames, a random phase per actuator) plus an AR(1) drift.
+    """
+
+    def __init__(self, delay: int = 2, noise: float = 0.01, seed: int = 0):
+        self.delay, self.noise = delay, noise
+        self.rng = np.random.default_rng(seed)
+        self.phase = self.rng.uniform(0, 2 * np.pi, N_ACT)
+        self.reset()
+
+    def reset(self) -> np.ndarray:
+        self.t = 0
+        self.drift = np.zeros(N_ACT)
+        self.queue = [np.zeros(N_ACT)] * self.delay
+        return self._observe()
+
+    def _observe(self) -> np.ndarray:
+        d = np.sin(2 * np.pi * self.t / 12 + self.phase) + self.drift
+        self.residual = d + self.queue[0]
+        return self.residual + self.noise * self.rng.standard_normal(N_ACT)
+
+    def step(self, v: np.ndarray) -> np.ndarray:
+        self.queue = self.queue[1:] + [np.asarray(v, float)]
+        self.t += 1
+        self.drift = 0.99 * self.drift + 0.05 * self.rng.standard_normal(N_ACT)
+        return self._observe()
+
+
+def _hp(**kw) -> config.PO4AOConfig:
+    hp = config.PO4AOConfig(episode_frames=200, warmup_episodes=6, warmup_noise=0.2, history=8, filters=16,
+                            ensemble=1, pretrain_cycles=40, dynamics_steps=20, policy_steps=10, seed=3)
+    for k, v in kw.items():
+        setattr(hp, k, v)
+    return hp
+
+
+def test_dynamics_learns_a_known_linear_delayed_system():
+    sys_ = DelayedLinearSystem(seed=1)
+    hp = _hp()
+    trainer = Trainer(hp, MASK, np.eye(N_ACT), N_ACT, leak=1.0, seed=0)
+    rng = np.random.default_rng(5)
+    for _ in range(hp.warmup_episodes):
+        obs, act = [], []
+        o, v = sys_.reset(), np.zeros(N_ACT)
+        for _ in range(hp.episode_frames):
+            a = -0.3 * o + 0.3 * rng.standard_normal(N_ACT)  # integrator + exploration
+            obs.append(o)
+            act.append(a)
+            v = v + a
+            o = sys_.step(v)
+        trainer.add_episode(np.array(obs), np.array(act), warmup=True)
+    trainer.train_cycle()  # includes pre-training
+    for _ in range(30):
+        trainer.train_cycle()
+    state, action, target = trainer._batch()
+    with torch.no_grad():
+        pred = trainer.dynamics(state, action).mean(0)
+    # Normalised error: the one-step prediction explains the observation's change; the floor is the
+    # measurement noise plus the unpredictable drift increment.
+    err = float(((pred - target) ** 2).mean() / ((target - state[:, 0].flatten(1)) ** 2).mean())
+    assert err < 0.1, err
+
+
+def _run(system: DelayedLinearSystem, frames: int, controller) -> float:
+    o = system.reset()
+    res = []
+    for _ in range(frames):
+        v = controller(o)
+        o = system.step(v)
+        res.append(np.mean(system.residual**2))
+    return float(np.mean(res[frames // 5 :]))
+
+
+def test_policy_optimisation_beats_the_best_integrator_on_a_delayed_sinusoid():
+    """Actor (EpisodeRunner) and learner (Trainer) exchange ReplayChunk and PolicyWeights messages
+    over the fake bus in one process; after warm-up and training the closed-loop residual variance
+    is well below the best integrator gain's on the same system."""
+    best = np.inf
+    for g in (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7):
+        v = np.zeros(N_ACT)
+
+        def integ(o, v=v, g=g):
+            v[:] = v - g * o
+            return v.copy()
+
+        best = min(best, _run(DelayedLinearSystem(seed=2), 2000, integ))
+
+    cfg = config.Config()
+    cfg.control.gain, cfg.control.leak = 0.4, 1.0
+    cfg.po4ao = _hp()
+    net = FakeNetwork()
+    k = Keys("alg")
+    actor_bus, learner_bus = FakeBus(net, role="actor"), FakeBus(net, role="learner")
+    replay_pub = actor_bus.publisher(k.replay, kind="reliable")
+    replay_sub = learner_bus.subscribe(k.replay, kind="fifo")
+    weights_pub = learner_bus.publisher(k.policy, kind="reliable")
+    weights_sub = actor_bus.subscribe(k.policy, kind="fifo")
+
+    runner = EpisodeRunner(cfg, MASK, np.eye(N_ACT), N_ACT)
+    trainer = Trainer(cfg.po4ao, MASK, np.eye(N_ACT), N_ACT, leak=1.0, seed=0)
+    system = DelayedLinearSystem(seed=2)
+    o = system.reset()
+    residual = []
+    episodes = cfg.po4ao.warmup_episodes + 14
+    for _ in range(episodes * cfg.po4ao.episode_frames):
+        o = system.step(runner.step(o))
+        residual.append(np.mean(system.residual**2))
+        rec = runner.take_finished()
+        if rec is None:
+            continue
+        replay_pub.put(m.encode(m.ReplayChunk(loop="alg", seq=rec.episode, episode=rec.episode, first_frame=rec.first_frame,
+                                              obs=rec.obs, actions=rec.actions, warmup=rec.warmup, policy_version=rec.policy_version)))
+        while (s := replay_sub.try_recv()) is not None:
+            chunk = m.decode(s.payload, m.ReplayChunk, loop="alg", n_act=N_ACT)
+            trainer.add_episode(chunk.obs, chunk.actions, chunk.warmup)
+        if trainer.warmup_done:
+            for _ in range(3):
+                stats = trainer.train_cycle()
+            arch, tensors = trainer.policy_message()
+            weights_pub.put(m.encode(m.PolicyWeights(loop="alg", policy_version=trainer.version, arch=arch, tensors=tensors)))
+        while (s := weights_sub.try_recv()) is not None:
+            w = m.decode(s.payload, m.PolicyWeights, loop="alg")
+            runner.offer_weights(w.arch, dict(w.tensors), w.policy_version)
+    assert runner.policy_version > 0 and stats["dynamics_loss"] < 1.0
+    last = float(np.mean(residual[-3 * cfg.po4ao.episode_frames :]))
+    print(f"po4ao {last:.4f} vs best integrator {best:.4f} ({last / best:.2f}x), guard events {runner.guard_events}")
+    assert last < 0.5 * best, (last, best, runner.guard_events)
