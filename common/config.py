@@ -191,8 +191,10 @@ class PO4AOConfig:
     """Frames per episode: the actor takes new weights and ships replay only at episode ends [frames]."""
     warmup_episodes: int = 20
     """Integrator + exploration-noise episodes before the first policy [episodes]."""
-    warmup_noise: float = 0.05
-    """Largest exploration-noise rms per actuator, as a fraction of the full stroke (2 command units) [-]."""
+    warmup_noise: float = 0.01
+    """Largest exploration-noise rms per actuator, as a fraction of the full stroke (2 command units) [-]
+    (paper: 5 % of PAPYRUS's stroke; here a unit command is 5 um of optical path, and 1 % = 100 nm rms
+    per actuator already dominates the first warm-up episodes, as the paper asks)."""
     history: int = 16
     """Past observations and actions in the state, k [frames] (paper 64; CPU preset 16)."""
     filters: int = 32
@@ -215,7 +217,7 @@ class PO4AOConfig:
     """Dynamics gradient steps per training cycle [-]."""
     policy_steps: int = 10
     """Policy gradient steps per training cycle [-]."""
-    pretrain_cycles: int = 30
+    pretrain_cycles: int = 20
     """Training cycles right after warm-up, before the first policy is published [-]."""
     warmup_share: float = 0.25
     """Share of each batch drawn from the warm-up buffer once policy data exists [-]."""
