@@ -48,18 +48,29 @@ class PO4AOController:
         self.policy: Policy | None = None
         self.version = 0
 
-    def load(self, arch: dict[str, Any], tensors: dict[str, np.ndarray], version: int) -> bool:
-        """Take weights if they are newer and of the same architecture; returns whether they were taken."""
-        if version <= self.version or not same_architecture(arch, self.arch):
-            return False
+    def prepare(self, arch: dict[str, Any], tensors: dict[str, np.ndarray]) -> Policy | None:
+        """Build a policy from weights (milliseconds: off the per-frame path); None if of another architecture."""
+        if not same_architecture(arch, self.arch):
+            return None
         policy = load_policy(arch, tensors)
         policy.eval()
+        return policy
+
+    def install(self, policy: Policy, version: int) -> bool:
+        """Swap in a prepared policy if it is newer (microseconds: done at an episode boundary)."""
+        if version <= self.version:
+            return False
         self.policy = policy
         self._inv_obs = 1.0 / float(policy.obs_scale)
         self._inv_act = 1.0 / float(policy.act_scale)
         self._act_scale = float(policy.act_scale)
         self.version = version
         return True
+
+    def load(self, arch: dict[str, Any], tensors: dict[str, np.ndarray], version: int) -> bool:
+        """prepare + install: take weights if newer and of the same architecture."""
+        policy = self.prepare(arch, tensors) if version > self.version else None
+        return policy is not None and self.install(policy, version)
 
     def push_obs(self, obs: np.ndarray) -> None:
         """o_t enters the history (channels 0..k-1 shift by one)."""

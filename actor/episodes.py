@@ -58,7 +58,7 @@ class EpisodeRunner:
         self.frame = 0
         self._t = 0
         self._first_frame = 0
-        self._pending: tuple[dict, dict, int] | None = None
+        self._pending: tuple[Any, int] | None = None  # (prepared policy, version)
         self._finished: EpisodeRecord | None = None
         self.guard_events = 0
         self.reference_power: float | None = None
@@ -86,9 +86,9 @@ class EpisodeRunner:
 
     def _start_episode(self) -> None:
         if self._pending is not None:
-            arch, tensors, version = self._pending
+            policy, version = self._pending
             self._pending = None
-            self.po4ao.load(arch, tensors, version)
+            self.po4ao.install(policy, version)
         self._t = 0
         self._guarded = False
         self._over = 0
@@ -146,9 +146,13 @@ class EpisodeRunner:
         return rec
 
     def offer_weights(self, arch: dict[str, Any], tensors: dict[str, np.ndarray], version: int) -> bool:
-        """Keep newer weights of the same architecture for the next episode boundary."""
-        newest = max(self.po4ao.version, self._pending[2] if self._pending else 0)
+        """Keep newer weights of the same architecture for the next episode boundary (the policy is
+        built here, off the per-frame path; the boundary only swaps a reference)."""
+        newest = max(self.po4ao.version, self._pending[1] if self._pending else 0)
         if version <= newest or not same_architecture(arch, self.arch):
             return False
-        self._pending = (arch, tensors, version)
+        policy = self.po4ao.prepare(arch, tensors)
+        if policy is None:
+            return False
+        self._pending = (policy, version)
         return True

@@ -8,7 +8,8 @@ a_(t-k..t-1); the dynamics also needs the candidate a_t and the target o_(t+1).
   minimise sum_h mean(o~_(t+h+1)^2) + lambda mean(a_(t+h)^2); backpropagate through the dynamics;
 - everything in units normalised by the warm-up standard deviations of o and a (fixed once warm-up
   ends; they travel with the policy weights);
-- Adam, gradient-norm clipping; the first cycle after warm-up pre-trains for `pretrain_cycles` cycles.
+- Adam, gradient-norm clipping; after warm-up, `pretrain_cycles` cycles run before the first policy
+  version (each call of `train_cycle` is one cycle, so a service can stop between them).
 """
 
 from __future__ import annotations
@@ -49,7 +50,8 @@ class Trainer:
         self.dynamics_opt = torch.optim.Adam(self.dynamics.parameters(), lr=hp.learning_rate)
         self.replay = Replay(hp.replay_episodes)
         self.version = 0
-        self.pretrained = False
+        self.cycles = 0
+        self.scales_set = False
         self._index = self.policy.index
         self._n = self.arch["n_across"]
 
@@ -117,24 +119,27 @@ class Trainer:
         return float(loss.detach())
 
     # -- a cycle -------------------------------------------------------------------------------------
+    @property
+    def pretraining(self) -> bool:
+        """True until `pretrain_cycles` cycles have run after warm-up (no policy version before)."""
+        return self.cycles < self.hp.pretrain_cycles
+
     def train_cycle(self) -> dict[str, float]:
-        """One training cycle (the first after warm-up pre-trains); the policy version increases."""
+        """One training cycle; the policy version increases once pre-training is over."""
         if not self.warmup_done:
             raise RuntimeError(f"warm-up not done: {len(self.replay.warmup)} of {self.hp.warmup_episodes} episodes")
         t0 = time.perf_counter()
-        cycles = 1
-        if not self.pretrained:
+        if not self.scales_set:
             self._set_scales()
-            cycles = max(1, self.hp.pretrain_cycles)
-            self.pretrained = True
-        d_losses, p_losses = [], []
-        for _ in range(cycles):
-            d_losses += [self._dynamics_step() for _ in range(self.hp.dynamics_steps)]
-            p_losses += [self._policy_step() for _ in range(self.hp.policy_steps)]
-        self.version += 1
+            self.scales_set = True
+        d_losses = [self._dynamics_step() for _ in range(self.hp.dynamics_steps)]
+        p_losses = [self._policy_step() for _ in range(self.hp.policy_steps)]
+        self.cycles += 1
+        if not self.pretraining:
+            self.version += 1
         return {
-            "dynamics_loss": float(np.mean(d_losses[-self.hp.dynamics_steps:])),
-            "policy_loss": float(np.mean(p_losses[-self.hp.policy_steps:])),
+            "dynamics_loss": float(np.mean(d_losses)) if d_losses else float("nan"),
+            "policy_loss": float(np.mean(p_losses)) if p_losses else float("nan"),
             "cycle_s": time.perf_counter() - t0,
             "replay_frames": float(self.replay.n_frames),
             "version": float(self.version),
@@ -153,7 +158,8 @@ class Trainer:
             "dynamics_opt": self.dynamics_opt.state_dict(),
             "replay": self.replay.state_dict(),
             "version": self.version,
-            "pretrained": self.pretrained,
+            "cycles": self.cycles,
+            "scales_set": self.scales_set,
             "rng": self.rng.bit_generator.state,
             "arch": dict(self.arch),
         }
@@ -165,5 +171,6 @@ class Trainer:
         self.dynamics_opt.load_state_dict(d["dynamics_opt"])
         self.replay.load_state_dict(d["replay"])
         self.version = int(d["version"])
-        self.pretrained = bool(d["pretrained"])
+        self.cycles = int(d["cycles"])
+        self.scales_set = bool(d["scales_set"])
         self.rng.bit_generator.state = d["rng"]

@@ -20,7 +20,7 @@ import signal
 import sys
 import threading
 import time
-from collections import Counter, deque
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -30,31 +30,13 @@ from po4ao.common import cli
 from po4ao.common import config as config_mod
 from po4ao.common.keys import Keys
 from po4ao.common.messages import Calibration, Cmd, MessageError, Obs, Science, Status, decode, encode
+from po4ao.common.servicekit import Rejections
 from po4ao.common.telemetry import TelemetryWriter
 
 from .runner import PlantLoop, run_standalone
 from .sim.system import AOSystem
 
 log = logging.getLogger("po4ao.plant")
-
-
-class Rejections:
-    """Counts rejected messages by reason and logs them without flooding the log."""
-
-    def __init__(self, what: str, first: int = 5, every: int = 1000):
-        self.what = what
-        self.by_reason: Counter[str] = Counter()
-        self._first, self._every = first, every
-
-    def add(self, reason: str, detail: str) -> None:
-        self.by_reason[reason] += 1
-        n = self.by_reason[reason]
-        if n <= self._first or n % self._every == 0:
-            log.warning("rejected %s (%s, #%d): %s", self.what, reason, n, detail)
-
-    @property
-    def total(self) -> int:
-        return sum(self.by_reason.values())
 
 
 class PlantService:
@@ -70,7 +52,7 @@ class PlantService:
         self.wait_actor_s = wait_actor_s
         self.n_act = self.system.geometry.n_valid
         self.stop = threading.Event()
-        self.rejected = Rejections("Cmd")
+        self.rejected = Rejections("Cmd", log)
         self.stale_cmds = 0
         self.dropped_frames = 0
         self.cmd_frames = 0

@@ -39,7 +39,8 @@ class Service:
         return self.proc.returncode
 
     def output(self) -> str:
-        self._fh.flush()
+        if not self._fh.closed:
+            self._fh.flush()
         return self.log.read_text(errors="replace")
 
 

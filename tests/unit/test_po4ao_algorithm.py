@@ -109,8 +109,7 @@ def test_dynamics_learns_a_known_linear_delayed_system():
             v = v + a
             o = sys_.step(v)
         trainer.add_episode(np.array(obs), np.array(act), warmup=True)
-    trainer.train_cycle()  # includes pre-training
-    for _ in range(30):
+    for _ in range(70):
         trainer.train_cycle()
     state, action, target = trainer._batch()
     with torch.no_grad():
@@ -174,6 +173,8 @@ def test_policy_optimisation_beats_the_best_integrator_on_a_delayed_sinusoid():
             chunk = m.decode(s.payload, m.ReplayChunk, loop="alg", n_act=N_ACT)
             trainer.add_episode(chunk.obs, chunk.actions, chunk.warmup)
         if trainer.warmup_done:
+            while trainer.pretraining:  # the learner service runs these while the loop goes on
+                trainer.train_cycle()
             for _ in range(3):
                 stats = trainer.train_cycle()
             arch, tensors = trainer.policy_message()

@@ -1,0 +1,100 @@
+"""CPU placement of a service process: pin it to one core, ask for a real-time scheduling class,
+keep torch to one thread.
+
+Shared by the actor (`po4ao.actor.pinning`) and the learner (when it trains on the CPU), so the
+learner never imports the actor.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+
+log = logging.getLogger(__name__)
+
+
+class AffinityError(RuntimeError):
+    """The requested core cannot be used (it does not exist, or this process may not run on it)."""
+
+
+def available_cpus() -> list[int]:
+    """The cores this process may run on (its affinity mask), sorted."""
+    if hasattr(os, "sched_getaffinity"):
+        return sorted(os.sched_getaffinity(0))
+    return list(range(os.cpu_count() or 1))  # pragma: no cover - not Linux
+
+
+def _ranges(cpus: list[int]) -> str:
+    """'0-3,6' for [0, 1, 2, 3, 6]."""
+    out, start, prev = [], None, None
+    for c in cpus:
+        if start is None:
+            start = prev = c
+        elif c == prev + 1:
+            prev = c
+        else:
+            out.append(f"{start}-{prev}" if prev != start else f"{start}")
+            start = prev = c
+    if start is not None:
+        out.append(f"{start}-{prev}" if prev != start else f"{start}")
+    return ",".join(out) or "none"
+
+
+def pin_to_cpu(cpu: int | None) -> list[int]:
+    """Pin this process (every thread started after the call, and the calling one) to core `cpu`.
+
+    None: leave the affinity as it is. Returns the affinity in force afterwards. Raises
+    AffinityError, naming the cores that are available, when `cpu` is not one of them.
+    """
+    avail = available_cpus()
+    if cpu is None:
+        return avail
+    if not hasattr(os, "sched_setaffinity"):  # pragma: no cover - not Linux
+        raise AffinityError("CPU pinning needs os.sched_setaffinity (Linux)")
+    if isinstance(cpu, bool) or not isinstance(cpu, int) or cpu < 0:
+        raise AffinityError(f"--cpu expects a core number >= 0, got {cpu!r}; available cores: {_ranges(avail)}")
+    if cpu not in avail:
+        total = os.cpu_count()
+        raise AffinityError(f"core {cpu} is not available to this process (available cores: {_ranges(avail)}"
+                            f"{f'; the machine has {total}' if total else ''})")
+    try:
+        os.sched_setaffinity(0, {cpu})
+    except OSError as exc:
+        raise AffinityError(f"cannot pin to core {cpu}: {exc} (available cores: {_ranges(avail)})") from exc
+    log.info("pinned to core %d (of %s)", cpu, _ranges(avail))
+    return available_cpus()
+
+
+def try_realtime_priority(priority: int = 10) -> bool:
+    """Ask for SCHED_FIFO at `priority` (clamped to the allowed range); True if granted.
+
+    Where it is not permitted (no CAP_SYS_NICE, RLIMIT_RTPRIO 0, a container), log why and go on
+    with the normal scheduler: the loop still runs, only with more jitter.
+    """
+    if not hasattr(os, "sched_setscheduler"):  # pragma: no cover - not Linux
+        log.info("real-time priority: os.sched_setscheduler is not available here; normal scheduling")
+        return False
+    try:
+        lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+        prio = min(max(int(priority), lo), hi)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except PermissionError as exc:
+        log.info("real-time priority (SCHED_FIFO) not permitted (%s; needs CAP_SYS_NICE or an RLIMIT_RTPRIO): "
+                 "normal scheduling", exc.strerror or exc)
+        return False
+    except OSError as exc:
+        log.info("real-time priority (SCHED_FIFO) unavailable (%s): normal scheduling", exc)
+        return False
+    log.info("real-time priority: SCHED_FIFO %d", prio)
+    return True
+
+
+def single_torch_thread() -> None:
+    """One intra-op and (where still settable) one inter-op torch thread."""
+    import torch
+
+    torch.set_num_threads(1)
+    try:
+        torch.set_num_interop_threads(1)
+    except RuntimeError:  # already set, or parallel work has started: harmless
+        pass

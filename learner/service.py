@@ -1,0 +1,466 @@
+"""`po4ao-learner`: trains the dynamics ensemble and the policy on the streamed replay, beside the loop.
+
+Flow: fetch the plant's calibration (`plant/calibration`, retried), build the `Trainer`, resume from
+`--checkpoint` if it exists, then:
+- a receive thread takes `ReplayChunk`s from `actor/replay` (FIFO subscription: the actor's
+  publisher is reliable/BLOCK, nothing is lost), validates them (rejects are counted by reason and
+  logged), checks the sequence numbers (a gap means chunks were lost (or rejected): counted in `seq_gaps`, logged;
+  a new publisher or a restarted actor starts a new sequence, counted in `seq_restarts`) and queues
+  the decoded chunks;
+- the main thread drains that queue into the Trainer before every cycle and, once the warm-up
+  episodes are in, runs training cycles back to back (new data or not: the model and the policy keep
+  improving on the replay); after each cycle it publishes `PolicyWeights` (version = trainer.version,
+  increasing across restarts) on `learner/policy` and keeps the encoded bytes for the
+  `learner/policy/latest` queryable; it checkpoints every `--checkpoint-every` seconds and at exit;
+- a status thread publishes `Status` about once a second (replay, version, losses, cycle time,
+  gaps, rejections).
+
+`--device auto` trains on CUDA when torch sees a GPU, else on the CPU; `--cpu N` pins the process
+to core N (on the CPU: the training threads; with CUDA: the host thread). Nothing received is ever
+unpickled: weights travel as named float32 arrays, and the only `torch.load` is of our own local
+checkpoint file (`po4ao.learner.checkpoint`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from po4ao.common import cli
+from po4ao.common import config as config_mod
+from po4ao.common.affinity import AffinityError, pin_to_cpu, single_torch_thread
+from po4ao.common.keys import Keys
+from po4ao.common.messages import MessageError, PolicyWeights, ReplayChunk, decode, encode
+from po4ao.common.servicekit import Rejections, StatusPublisher, fetch_calibration
+
+from . import checkpoint as ckpt
+
+log = logging.getLogger("po4ao.learner")
+
+DEVICES = ("auto", "cpu", "cuda")
+"""Values of --device."""
+
+
+def resolve_device(choice: str) -> str:
+    """'auto' -> 'cuda' if torch sees a GPU, else 'cpu'; 'cuda' without a GPU is an error."""
+    import torch
+
+    if choice == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if choice == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("--device cuda: torch sees no CUDA device (torch %s)" % torch.__version__)
+    return choice
+
+
+class SeqTracker:
+    """Sequence numbers of one key: gaps (lost chunks) and restarts (a new publisher, or seq going back)."""
+
+    def __init__(self) -> None:
+        self.source: str | None = None
+        self.last: int | None = None
+        self.gaps = 0
+        """Sequence numbers missing between consecutive accepted chunks of one publisher: lost on
+        the way, or rejected here (an undecodable chunk's seq cannot be read) [chunks]."""
+        self.gap_events = 0
+        self.restarts = 0
+        self.duplicates = 0
+
+    def check(self, seq: int, source: str | None) -> tuple[str, int]:
+        """(verdict, missing): verdict 'ok', 'gap' (missing > 0 chunks lost before this one),
+        'restart' (a new publisher, or seq back to an earlier value) or 'duplicate'."""
+        if self.last is None or (source is not None and source != self.source):
+            fresh = self.last is None
+            self.source, self.last = source, seq
+            if fresh:
+                return "ok", 0  # a stream joined under way: what came before was not ours to see
+            self.restarts += 1
+            return "restart", 0
+        if seq == self.last:
+            self.duplicates += 1
+            return "duplicate", 0
+        if seq < self.last:
+            self.restarts += 1
+            self.last = seq
+            return "restart", 0
+        missing = seq - self.last - 1
+        self.last = seq
+        if missing:
+            self.gaps += missing
+            self.gap_events += 1
+            return "gap", missing
+        return "ok", 0
+
+
+class LearnerService:
+    """The learner on a bus (`Bus` or `FakeBus`). `run()` returns the summary, or None when no
+    calibration came."""
+
+    def __init__(self, cfg: config_mod.Config, bus: Any, keys: Keys, device: str = "cpu",
+                 checkpoint_path: Path | None = None, checkpoint_every_s: float = 30.0,
+                 max_versions: int | None = None, wait_plant_s: float = 60.0,
+                 stop: threading.Event | None = None, trainer_factory: Callable[..., Any] | None = None):
+        self.cfg = cfg
+        self.bus = bus
+        self.keys = keys
+        self.device = device
+        self.checkpoint_path = checkpoint_path
+        self.checkpoint_every_s = checkpoint_every_s
+        self.max_versions = max_versions
+        self.wait_plant_s = wait_plant_s
+        self.stop = stop or threading.Event()
+        self._make_trainer = trainer_factory
+        self.trainer: Any = None
+        self.n_act = 0
+        self.state = "starting"
+        self.rejected = Rejections("ReplayChunk", log)
+        self.seq = SeqTracker()
+        self._queue: collections.deque = collections.deque()
+        self._queue_cv = threading.Condition()
+        self._latest: bytes | None = None
+        self._latest_lock = threading.Lock()
+        self._policy_seq = 0
+        # counters
+        self.chunks_received = 0
+        self.chunks_added = 0
+        self.chunks_refused = 0
+        self.frames_received = 0
+        self.warmup_chunks = 0
+        self.policy_chunks = 0
+        self.versions_published = 0
+        self.cycles = 0
+        self.resumed_version = 0
+        self.checkpoints_saved = 0
+        self.last_stats: dict[str, float] = {}
+        self.cycle_s_total = 0.0
+        self._last_checkpoint = time.monotonic()
+
+    # -- receive thread -----------------------------------------------------------------------------
+    def _receive(self, sub) -> None:
+        while True:
+            sample = sub.recv(timeout_s=0.5)
+            if sample is None:
+                if sub.closed or self.stop.is_set():
+                    return
+                continue
+            try:
+                chunk = decode(sample.payload, ReplayChunk, loop=self.keys.loop, n_act=self.n_act)
+            except MessageError as exc:
+                self.rejected.add(exc.reason, str(exc))
+                continue
+            verdict, missing = self.seq.check(chunk.seq, sample.source)
+            if verdict == "gap":
+                log.warning("replay: %d chunk(s) missing before seq %d (episode %d; lost on the way or rejected "
+                            "here); %d missing so far",
+                            missing, chunk.seq, chunk.episode, self.seq.gaps)
+            elif verdict == "restart":
+                log.info("replay: new sequence from %s at seq %d (actor restarted?)", sample.source, chunk.seq)
+            elif verdict == "duplicate":
+                self.rejected.add("duplicate", f"ReplayChunk seq {chunk.seq} received twice")
+                continue
+            self.chunks_received += 1
+            self.frames_received += int(chunk.obs.shape[0])
+            with self._queue_cv:
+                self._queue.append(chunk)
+                self._queue_cv.notify()
+
+    def _drain(self) -> int:
+        """Move the queued chunks into the Trainer (main thread); returns how many were added."""
+        with self._queue_cv:
+            chunks = list(self._queue)
+            self._queue.clear()
+        added = 0
+        for c in chunks:
+            try:
+                self.trainer.add_episode(np.asarray(c.obs, np.float32), np.asarray(c.actions, np.float32), bool(c.warmup))
+            except (ValueError, RuntimeError) as exc:  # e.g. an episode shorter than the history
+                self.chunks_refused += 1
+                log.warning("episode %d (seq %d, %d frames) not added to the replay: %s",
+                            c.episode, c.seq, c.obs.shape[0], exc)
+                continue
+            added += 1
+            self.chunks_added += 1
+            if c.warmup:
+                self.warmup_chunks += 1
+            else:
+                self.policy_chunks += 1
+        return added
+
+    def _wait_for_data(self, timeout_s: float) -> None:
+        with self._queue_cv:
+            if not self._queue:
+                self._queue_cv.wait(timeout_s)
+
+    # -- weights --------------------------------------------------------------------------------------
+    def _publish_policy(self, pub, trained: bool = True) -> None:
+        """Publish the Trainer's policy; `trained` False for re-announcing a resumed version (not
+        counted in versions_published, which --max-versions limits)."""
+        arch, tensors = self.trainer.policy_message()
+        tensors = {name: np.ascontiguousarray(np.asarray(t), dtype=np.float32) for name, t in tensors.items()}
+        payload = encode(PolicyWeights(loop=self.keys.loop, seq=self._policy_seq,
+                                       policy_version=int(self.trainer.version), arch=arch, tensors=tensors))
+        pub.put(payload)
+        self._policy_seq += 1
+        with self._latest_lock:
+            self._latest = payload
+        if trained:
+            self.versions_published += 1
+
+    def _answer_latest(self, _payload: bytes | None) -> bytes | None:
+        with self._latest_lock:
+            return self._latest  # None: no reply before the first policy
+
+    # -- checkpoint ------------------------------------------------------------------------------------
+    def _resume(self) -> None:
+        p = self.checkpoint_path
+        if p is None or not p.exists():
+            if p is not None:
+                log.info("no checkpoint at %s yet: starting fresh", p)
+            return
+        state, meta = ckpt.load(p)
+        self.trainer.load_state_dict(state)
+        self.resumed_version = int(self.trainer.version)
+        log.info("resumed from %s: policy version %d, warm-up done %s (saved %s)", p, self.resumed_version,
+                 self.trainer.warmup_done, time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(meta.get("saved_unix_s", 0)))
+                 if "saved_unix_s" in meta else "?")
+
+    def _save(self, why: str) -> None:
+        if self.checkpoint_path is None:
+            return
+        t0 = time.perf_counter()
+        ckpt.save(self.checkpoint_path, self.trainer.state_dict(),
+                  {"loop": self.keys.loop, "scenario": self.cfg.name, "version": int(self.trainer.version),
+                   "saved_unix_s": time.time()})
+        self.checkpoints_saved += 1
+        self._last_checkpoint = time.monotonic()
+        log.info("checkpoint (%s): version %d saved to %s in %.2f s", why, self.trainer.version,
+                 self.checkpoint_path, time.perf_counter() - t0)
+
+    # -- status ------------------------------------------------------------------------------------------
+    def counters(self) -> dict[str, float]:
+        t = self.trainer
+        c: dict[str, float] = {
+            "replay_chunks": self.chunks_received,
+            "received_frames": self.frames_received,
+            "replay_episodes": self.chunks_added,
+            "warmup_episodes": self.warmup_chunks,
+            "policy_episodes": self.policy_chunks,
+            "episodes_refused": self.chunks_refused,
+            "queued_chunks": len(self._queue),
+            "policy_version": int(t.version) if t is not None else 0,
+            "versions_published": self.versions_published,
+            "cycles": self.cycles,
+            "resumed_version": self.resumed_version,
+            "checkpoints": self.checkpoints_saved,
+            "seq_gaps": self.seq.gaps,
+            "seq_gap_events": self.seq.gap_events,
+            "seq_restarts": self.seq.restarts,
+            "warmup_done": int(bool(t.warmup_done)) if t is not None else 0,
+        }
+        for k, v in self.last_stats.items():  # the Trainer's: dynamics_loss, policy_loss, cycle_s, replay_frames
+            if k in c or k == "version":
+                continue
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
+                c[k] = v
+        c.update(self.rejected.counters("rejected_chunks"))
+        return c
+
+    def _snapshot(self) -> tuple[str, dict, str]:
+        msg = f"{self.cfg.name}, device {self.device}"
+        if self.last_stats:
+            msg += f", version {self.trainer.version}"
+        return self.state, self.counters(), msg
+
+    # -- run ------------------------------------------------------------------------------------------------
+    def run(self) -> dict[str, Any] | None:
+        k, bus = self.keys, self.bus
+        status = StatusPublisher(bus, k, "learner", self._snapshot, self.cfg.plant.status_period_s).start()
+        try:
+            # Subscribe first: chunks the actor ships while the calibration and the Trainer are
+            # being set up wait in the FIFO (decoded once n_act is known) instead of being missed.
+            sub = bus.subscribe(k.replay, kind="fifo")
+            if self._make_trainer is None:
+                from .training import Trainer  # noqa: F401 - imports torch now, before the data flows
+
+            cal = fetch_calibration(bus, k, timeout_s=self.wait_plant_s, stop=self.stop, logger=log)
+            if cal is None:
+                self.state = "stopped"
+                return None
+            mask = np.array(cal.mask, dtype=bool)
+            self.n_act = int(mask.sum())
+            self.trainer = self._build_trainer(mask, np.array(cal.modal_basis, dtype=np.float32), int(cal.n_controlled))
+            self._resume()
+            policy_pub = bus.publisher(k.policy, kind="reliable")
+            bus.queryable(k.policy_latest, self._answer_latest)
+            if self.trainer.version > 0:  # resumed: serve (and announce) the policy we have
+                self._publish_policy(policy_pub, trained=False)
+            receiver = threading.Thread(target=self._receive, args=(sub,), name="learner-receive", daemon=True)
+            receiver.start()
+            bus.liveliness_token(k.alive("learner"))
+            self.state = "waiting_warmup"
+            log.info("learner ready: loop %r, device %s, %d actuators, %d controlled modes, version %d",
+                     k.loop, self.device, self.n_act, cal.n_controlled, self.trainer.version)
+            try:
+                self._loop(policy_pub)
+            finally:
+                self.state = "stopping"
+                self.stop.set()
+                sub.close()
+                receiver.join(timeout=5)
+                if self.trainer is not None and self.cycles:
+                    try:
+                        self._save("exit")
+                    except Exception:  # noqa: BLE001 - report, do not mask the exit
+                        log.exception("final checkpoint failed")
+            self.state = "stopped"
+            return self.summary()
+        finally:
+            self.state = "stopped"
+            status.stop(final=True)
+
+    def _build_trainer(self, mask: np.ndarray, modal_basis: np.ndarray, n_controlled: int):
+        if self._make_trainer is not None:
+            return self._make_trainer(self.cfg, mask, modal_basis, n_controlled, self.device)
+        from .training import Trainer
+
+        return Trainer(self.cfg.po4ao, mask, modal_basis, n_controlled, self.cfg.control.leak,
+                       device=self.device, seed=self.cfg.po4ao.seed)
+
+    def _loop(self, policy_pub) -> None:
+        t = self.trainer
+        announced = False
+        while not self.stop.is_set():
+            self._drain()
+            if not t.warmup_done:
+                self._wait_for_data(0.2)
+                continue
+            if not announced:
+                announced = True
+                log.info("warm-up data in (%d warm-up episodes): %s", self.warmup_chunks,
+                         "training" if self.cycles or t.version else
+                         f"pre-training ({self.cfg.po4ao.pretrain_cycles} cycles) before the first policy")
+            self.state = "pretraining" if t.pretraining else "training"
+            before = t.version
+            stats = t.train_cycle()  # one cycle a call (pre-training too), so a stop request is seen between cycles
+            self.cycles += 1
+            self.last_stats = dict(stats)
+            self.cycle_s_total += float(stats.get("cycle_s", 0.0))
+            if t.version == before:
+                continue  # still pre-training: nothing to publish yet
+            self._publish_policy(policy_pub)
+            if self.versions_published <= 3 or self.versions_published % 50 == 0:
+                log.info("policy version %d published: dynamics loss %.4g, policy loss %.4g, cycle %.2f s, replay %d frames",
+                         t.version, stats.get("dynamics_loss", float("nan")), stats.get("policy_loss", float("nan")),
+                         stats.get("cycle_s", float("nan")), int(stats.get("replay_frames", 0)))
+            self.state = "training"
+            if self.checkpoint_path is not None and time.monotonic() - self._last_checkpoint >= self.checkpoint_every_s:
+                self._save("periodic")
+            if self.max_versions is not None and self.versions_published >= self.max_versions:
+                log.info("%d versions published (--max-versions): stopping", self.versions_published)
+                break
+
+    def summary(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"scenario": self.cfg.name, "loop": self.keys.loop, "device": self.device,
+                               "n_act": self.n_act}
+        out.update(self.counters())
+        if self.cycles:
+            out["cycle_s_mean"] = self.cycle_s_total / self.cycles
+        return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="po4ao-learner",
+        description="Trains PO4AO's dynamics ensemble and policy on the replay the actor streams, "
+        "publishes versioned policy weights, checkpoints and resumes.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=cli.config_epilog(),
+    )
+    cli.add_config_args(p)
+    cli.add_bus_args(p)
+    g = p.add_argument_group("run")
+    g.add_argument("--device", choices=DEVICES, default="auto", help="where to train: auto = cuda if available, else cpu (default auto)")
+    g.add_argument("--cpu", type=int, default=None, metavar="N",
+                   help="pin the learner to core N (sched_setaffinity); on the CPU it then trains with one thread")
+    g.add_argument("--threads", type=int, default=None, metavar="N", help="torch threads on the CPU (default: 1 when pinned, torch's default otherwise)")
+    g.add_argument("--checkpoint", type=Path, default=None, metavar="PATH",
+                   help="resume from PATH if it exists; save there every --checkpoint-every seconds and at exit "
+                        "(a local file of ours only: it is unpickled when loaded)")
+    g.add_argument("--checkpoint-every", type=float, default=30.0, metavar="S", help="seconds between checkpoints (0: after every cycle; default 30)")
+    g.add_argument("--max-versions", type=int, default=None, metavar="N", help="stop after publishing N policy versions in this run")
+    g.add_argument("--wait-plant", type=float, default=60.0, metavar="S", help="wait up to S seconds for the plant's calibration (default 60)")
+    g.add_argument("--summary-json", type=Path, default=None, metavar="PATH", help="write the run's counters as JSON")
+    cli.add_log_args(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    cli.setup_logging(args.log_level, "learner")
+    try:
+        cfg = cli.config_from_args(args)
+    except config_mod.ConfigError as exc:
+        print(f"po4ao-learner: {exc}", file=sys.stderr)
+        return 2
+    if args.print_config:
+        print(config_mod.to_toml(cfg), end="")
+        return 0
+    if args.max_versions is not None and args.max_versions < 1:
+        print("po4ao-learner: --max-versions must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        device = resolve_device(args.device)
+        pin_to_cpu(args.cpu)
+    except (AffinityError, RuntimeError) as exc:
+        print(f"po4ao-learner: {exc}", file=sys.stderr)
+        return 2
+    if device == "cpu":
+        import torch
+
+        if args.threads is not None:
+            torch.set_num_threads(max(1, args.threads))
+        elif args.cpu is not None:
+            single_torch_thread()
+    log.info("training on %s", device)
+
+    bus_cfg = cli.bus_config_from_args(args)
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        from po4ao.common.bus import Bus
+
+        with Bus(bus_cfg, role="learner") as bus:
+            service = LearnerService(cfg, bus, Keys(bus_cfg.loop), device=device, checkpoint_path=args.checkpoint,
+                                     checkpoint_every_s=args.checkpoint_every, max_versions=args.max_versions,
+                                     wait_plant_s=args.wait_plant, stop=stop)
+            summary = service.run()
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+    if summary is None:
+        return 0 if stop.is_set() else 1  # stopped while waiting for the plant: a clean exit
+    print(f"learner ({summary['device']}): {summary['replay_episodes']} episodes ({summary['received_frames']} frames), "
+          f"version {summary['policy_version']} ({summary['versions_published']} published this run), "
+          f"seq gaps {summary['seq_gaps']}, rejected chunks {summary['rejected_chunks']}")
+    if args.summary_json:
+        args.summary_json.parent.mkdir(parents=True, exist_ok=True)
+        args.summary_json.write_text(json.dumps(summary, indent=2) + "\n")
+        log.info("summary written to %s", args.summary_json)
+    return 0
+
+
+__all__ = ["LearnerService", "SeqTracker", "resolve_device", "build_parser", "main"]

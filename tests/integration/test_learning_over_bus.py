@@ -1,0 +1,69 @@
+"""Learning works end to end over the bus: plant, actor and learner as real processes on `tiny` with
+strong wind and a tip/tilt vibration; after warm-up and training PO4AO's residual variance is below
+0.8x that of the best integrator gain of a scan, on the same turbulence seed and the same frames."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from po4ao.common import config
+from po4ao.common.telemetry import read
+from po4ao.plant.runner import PlantLoop
+from po4ao.plant.sim.system import AOSystem
+
+SCENARIO = "tiny"
+HARD = [
+    "atmosphere.wind_speed_m_s=[25.0,20.0,30.0,35.0,15.0]",  # strong wind: the integrator's delay error dominates
+    "vibration.frequencies_hz=[45.0]",
+    "vibration.amplitudes_nm=[80.0]",
+    "vibration.angles_deg=[30.0]",
+    "vibration.fluctuation_depth=0.3",
+    "plant.seed=7",
+    "po4ao.episode_frames=500",
+    "po4ao.warmup_episodes=8",
+    "po4ao.pretrain_cycles=6",
+]
+FRAMES = 60_000
+EVAL = 5_000  # the last frames: the same turbulence and noise draws for every controller
+
+
+def _integrator_variance(gain: float) -> float:
+    """The plant's internal integrator on the same seed and frames (what `po4ao-plant --standalone` runs)."""
+    cfg = config.load(SCENARIO, [*HARD, f"control.gain={gain}"])
+    loop = PlantLoop(AOSystem(cfg), frames=FRAMES)
+    loop.reset()
+    for _ in range(FRAMES):
+        loop.advance(loop.internal_command())
+    res = np.asarray(loop._rows["residual_nm"])
+    return float(np.mean(res[-EVAL:] ** 2))
+
+
+@pytest.mark.slow
+def test_po4ao_beats_the_best_integrator_over_the_bus(services, loop_name, plant_endpoint, tmp_path):
+    sets = [a for s in HARD for a in ("--set", s)]
+    common = ["--scenario", SCENARIO, *sets, "--loop", loop_name]
+    plant = services("plant", ["po4ao-plant", *common, "--listen", plant_endpoint, "--frames", str(FRAMES),
+                               "--wait-actor", "120", "--telemetry", str(tmp_path / "po4ao.h5"),
+                               "--summary-json", str(tmp_path / "plant.json")])
+    learner = services("learner", ["po4ao-learner", *common, "--connect", plant_endpoint, "--cpu", "1", "--device", "cpu"])
+    actor = services("actor", ["po4ao-actor", *common, "--connect", plant_endpoint, "--cpu", "0",
+                               "--summary-json", str(tmp_path / "actor.json")])
+    assert plant.wait(900) == 0, plant.output()
+    actor.stop()
+    learner.stop()
+    # Then, in this process (not competing with the learner for the CPU): the integrator scan.
+    scan = {g: _integrator_variance(g) for g in (0.3, 0.5, 0.7, 0.9)}
+    res = read(tmp_path / "po4ao.h5")["plant"]["residual_nm"].astype(float)
+    po4ao = float(np.mean(res[-EVAL:] ** 2))
+    best_gain = min(scan, key=scan.get)
+    summary = json.loads((tmp_path / "plant.json").read_text())
+    actor_summary = json.loads((tmp_path / "actor.json").read_text())
+    print(f"PO4AO {np.sqrt(po4ao):.1f} nm vs best integrator (g={best_gain}) {np.sqrt(scan[best_gain]):.1f} nm: "
+          f"variance ratio {po4ao / scan[best_gain]:.3f}; scan {({g: round(float(np.sqrt(v)), 1) for g, v in scan.items()})}; "
+          f"policy version {actor_summary.get('policy_version')}, guard events {actor_summary.get('guard_events')}")
+    assert summary["safe_mode_frames"] == 0 and summary["cmd_frames"] == FRAMES
+    assert actor_summary["policy_version"] >= 3
+    assert po4ao < 0.8 * scan[best_gain]

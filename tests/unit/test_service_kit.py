@@ -1,0 +1,313 @@
+"""The actor and learner services' plumbing, in one process on the fake bus: pinning, the latency
+ring, sequence tracking, checkpoints, the actor's frame loop (validation, ordering, weight swaps at
+episode boundaries, replay) and the learner's (gaps, versions, the latest-policy queryable)."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from po4ao.common import config as config_mod
+from po4ao.common import messages as m
+from po4ao.common.affinity import AffinityError, available_cpus, pin_to_cpu
+from po4ao.common.config import BusConfig
+from po4ao.common.fakebus import FakeBus, FakeNetwork
+from po4ao.common.integrator import Integrator
+from po4ao.common.keys import Keys
+from po4ao.common.servicekit import LatencyRing, Rejections
+from po4ao.learner.service import LearnerService, SeqTracker
+
+LOOP = "unit"
+
+
+# ---------------------------------------------------------------------------------------------
+# Small pieces
+
+
+def test_pin_to_a_missing_core_names_the_available_ones():
+    before = available_cpus()
+    with pytest.raises(AffinityError) as exc:
+        pin_to_cpu(4096)
+    text = str(exc.value)
+    assert "4096" in text and "available cores" in text and str(before[0]) in text
+    assert available_cpus() == before  # nothing changed
+    assert pin_to_cpu(None) == before
+
+
+def test_pin_to_an_available_core_and_back():
+    before = available_cpus()
+    try:
+        assert pin_to_cpu(before[-1]) == [before[-1]]
+    finally:
+        os.sched_setaffinity(0, before)
+
+
+def test_actor_cli_refuses_a_core_that_does_not_exist(capsys):
+    from po4ao.actor.service import main
+
+    assert main(["--scenario", "tiny", "--cpu", "4096"]) == 2
+    assert "core 4096 is not available" in capsys.readouterr().err
+
+
+def test_latency_ring_keeps_the_newest_and_reports_percentiles():
+    ring = LatencyRing(8)
+    assert ring.stats_us("x") == {}
+    for ns in range(1, 13):  # 1..12 us
+        ring.add(ns * 1000)
+    assert sorted(ring.window()) == [n * 1000 for n in range(5, 13)]
+    assert list(ring.window(3)) == [10_000, 11_000, 12_000]
+    s = ring.stats_us("lat", last=4)
+    assert s["lat_max"] == 12.0 and s["lat_p50"] == pytest.approx(10.5)
+    assert ring.max_ns == 12_000 and ring.n == 12
+
+
+def test_seq_tracker_gaps_restarts_duplicates():
+    t = SeqTracker()
+    assert t.check(5, "a") == ("ok", 0)  # joined under way
+    assert t.check(6, "a") == ("ok", 0)
+    assert t.check(9, "a") == ("gap", 2)
+    assert t.check(9, "a") == ("duplicate", 0)
+    assert t.check(0, "b") == ("restart", 0)  # another publisher: a new sequence
+    assert t.check(1, "b") == ("ok", 0)
+    assert t.check(0, "b") == ("restart", 0)  # seq went back: the actor restarted
+    assert (t.gaps, t.gap_events, t.restarts, t.duplicates) == (2, 1, 2, 1)
+
+
+def test_rejections_count_by_reason():
+    r = Rejections("Obs")
+    r.add("shape", "x")
+    r.add("shape", "y")
+    r.add("loop", "z")
+    assert r.counters("rejected_obs") == {"rejected_obs": 3, "rejected_obs_shape": 2, "rejected_obs_loop": 1}
+
+
+def test_checkpoint_is_atomic_and_round_trips(tmp_path, monkeypatch):
+    torch = pytest.importorskip("torch")
+    from po4ao.learner import checkpoint as ckpt
+
+    path = tmp_path / "c.ckpt"
+    state = {"w": torch.arange(4.0), "version": 7, "replay": [np.ones((3, 2), np.float32)]}
+    ckpt.save(path, state, {"note": "x"})
+    got, meta = ckpt.load(path)
+    assert got["version"] == 7 and torch.equal(got["w"], state["w"]) and meta["note"] == "x"
+    np.testing.assert_array_equal(got["replay"][0], state["replay"][0])
+
+    # a crash while writing leaves the previous checkpoint intact and no temporary behind
+    def boom(*_a, **_k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", boom)
+    with pytest.raises(OSError):
+        ckpt.save(path, {"version": 8})
+    monkeypatch.undo()
+    assert ckpt.load(path)[0]["version"] == 7
+    assert [p.name for p in tmp_path.iterdir()] == ["c.ckpt"]
+
+    (tmp_path / "junk.ckpt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ckpt.CheckpointError):
+        ckpt.load(tmp_path / "junk.ckpt")
+
+
+# ---------------------------------------------------------------------------------------------
+# The services on the fake bus
+
+
+def _calibration(n_across: int = 5) -> m.Calibration:
+    yy, xx = np.mgrid[:n_across, :n_across] - (n_across - 1) / 2
+    mask = (xx**2 + yy**2) <= (n_across / 2) ** 2
+    n_act = int(mask.sum())
+    rng = np.random.default_rng(3)
+    q, _ = np.linalg.qr(rng.standard_normal((n_act, n_act - 1)))
+    return m.Calibration(loop=LOOP, mask=mask, modal_basis=q.astype(np.float32), n_controlled=n_act - 3,
+                         command_matrix=rng.standard_normal((n_act, 2 * n_act)).astype(np.float32),
+                         loop_hz=500.0, delay_frames=2, config_toml=config_mod.to_toml(config_mod.load("tiny")))
+
+
+def _cfg(*overrides: str) -> config_mod.Config:
+    return config_mod.load("tiny", ["po4ao.episode_frames=10", "po4ao.warmup_episodes=1", "po4ao.history=4",
+                                    "po4ao.filters=8", *overrides])
+
+
+class _Plant:
+    """The test's plant: serves a calibration, publishes Obs, collects Cmds."""
+
+    def __init__(self, net: FakeNetwork, cal: m.Calibration):
+        self.bus = FakeBus(net, role="plant", cfg=BusConfig(loop=LOOP))
+        self.k = Keys(LOOP)
+        payload = m.encode(cal)
+        self.bus.queryable(self.k.calibration, lambda _p: payload)
+        self.obs_pub = self.bus.publisher(self.k.obs, kind="latest")
+        self.cmds = self.bus.subscribe(self.k.cmd, kind="fifo")
+        self.n_act = int(cal.mask.sum())
+        self.seq = 0
+
+    def obs(self, frame: int, o: np.ndarray, n_act: int | None = None) -> None:
+        self.obs_pub.put(m.encode(m.Obs(loop=LOOP, seq=self.seq, frame=frame, obs=np.asarray(o, np.float32),
+                                        residual_nm=1.0, safe_mode=False)))
+        self.seq += 1
+
+    def cmd(self, timeout_s: float = 10.0) -> m.Cmd:
+        s = self.cmds.recv(timeout_s=timeout_s)
+        assert s is not None, "no command"
+        return m.decode(s.payload, m.Cmd, loop=LOOP, n_act=self.n_act)
+
+
+def _until(cond, timeout_s: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < deadline, "condition not met in time"
+        time.sleep(0.001)
+
+
+def _start(service) -> tuple[threading.Thread, dict]:
+    out: dict = {}
+    t = threading.Thread(target=lambda: out.setdefault("summary", service.run()), daemon=True)
+    t.start()
+    return t, out
+
+
+def test_actor_integrator_answers_every_frame_and_rejects_bad_obs():
+    from po4ao.actor.service import ActorService
+
+    net = FakeNetwork()
+    cal = _calibration()
+    plant = _Plant(net, cal)
+    n = plant.n_act
+    cfg = _cfg()
+    with FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP)) as bus:
+        svc = ActorService(cfg, bus, Keys(LOOP), controller="integrator", frames=30)
+        thread, out = _start(svc)
+        assert plant.bus.wait_alive(plant.k.alive("actor"), timeout_s=10)
+        ref = Integrator(n, cfg.control.gain, cfg.control.leak)
+        rng = np.random.default_rng(0)
+        for f in range(30):
+            o = (0.01 * rng.standard_normal(n)).astype(np.float32)
+            if f == 5:
+                plant.obs_pub.put(m.encode(m.Obs(loop=LOOP, frame=f, obs=np.zeros(n - 1, np.float32),
+                                                 residual_nm=1.0, safe_mode=False)))  # wrong actuator count
+                _until(lambda: svc.rejected_obs.total == 1)
+                plant.obs_pub.put(b"\x01garbage")
+                _until(lambda: svc.rejected_obs.total == 2)
+            plant.obs(f, o)
+            c = plant.cmd()
+            assert c.frame == f and c.controller == "integrator" and c.policy_version == 0
+            np.testing.assert_allclose(c.command, ref.step(o.astype(float)), rtol=1e-6, atol=1e-7)
+            if f == 7:
+                plant.obs(7, o)  # duplicate frame: skipped, never answered twice
+                _until(lambda: svc.stale_obs == 1)
+        thread.join(10)
+    s = out["summary"]
+    assert s["frames"] == 30 and s["rejected_obs"] == 2 and s["rejected_obs_shape"] == 1 and s["rejected_obs_msgpack"] == 1
+    assert s["stale_obs"] == 1 and plant.cmds.try_recv() is None
+    assert s["latency_us_p50"] > 0 and s["replay_chunks"] == 0
+
+
+def test_actor_po4ao_swaps_weights_at_episode_boundaries_and_ships_replay():
+    from po4ao.actor.service import ActorService
+    from po4ao.common.networks import Policy, make_arch, modal_filter, policy_tensors
+
+    net = FakeNetwork()
+    cal = _calibration()
+    plant = _Plant(net, cal)
+    n = plant.n_act
+    cfg = _cfg()
+    hp = cfg.po4ao
+    learner = FakeBus(net, role="learner", cfg=BusConfig(loop=LOOP))
+    k = Keys(LOOP)
+    replay = learner.subscribe(k.replay, kind="fifo")
+    policy_pub = learner.publisher(k.policy, kind="reliable")
+    arch = make_arch(cal.mask, hp.history, hp.filters, hp.action_clip)
+    policy = Policy(arch, modal_filter(cal.modal_basis, cal.n_controlled))
+    tensors = {name: np.zeros_like(t) if name.startswith("net.") else t for name, t in policy_tensors(policy).items()}
+
+    def weights(version: int, arch_: dict = arch) -> bytes:
+        return m.encode(m.PolicyWeights(loop=LOOP, policy_version=version, arch=arch_, tensors=tensors))
+
+    with FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP)) as bus:
+        svc = ActorService(cfg, bus, k, controller="po4ao", frames=40)
+        thread, out = _start(svc)
+        assert plant.bus.wait_alive(k.alive("actor"), timeout_s=10)
+        versions = []
+        for f in range(40):
+            if f == 12:  # mid-episode 1 (the first policy episode): kept for the boundary at frame 20
+                policy_pub.put(weights(1))
+                policy_pub.put(weights(3, {**arch, "filters": 16}))  # another architecture: refused
+            plant.obs(f, np.full(n, 1e-3, np.float32))
+            c = plant.cmd()
+            versions.append((c.policy_version, c.controller))
+        thread.join(10)
+    s = out["summary"]
+    # episode 0 warm-up, episode 1 policy phase without weights (integrator), episode 2 policy 1
+    assert versions[:20] == [(0, "integrator")] * 20
+    assert versions[20:] == [(1, "po4ao")] * 20
+    assert s["policy_version"] == 1 and s["policy_swaps"] == 1 and s["weights_offered"] == 1 and s["weights_refused"] == 1
+    chunks = [m.decode(x.payload, m.ReplayChunk, loop=LOOP, n_act=n) for x in replay.drain()]
+    assert [c.seq for c in chunks] == [0, 1, 2, 3] and [c.episode for c in chunks] == [0, 1, 2, 3]
+    assert [c.warmup for c in chunks] == [True, False, False, False]
+    assert [c.policy_version for c in chunks] == [0, 0, 1, 1]
+    assert [c.first_frame for c in chunks] == [0, 10, 20, 30] and all(c.obs.shape == (10, n) for c in chunks)
+    learner.close()
+
+
+class _StubTrainer:
+    """Trainer stand-in: warm-up done after `need` warm-up episodes; each cycle makes a version."""
+
+    def __init__(self, need: int = 2):
+        self.need, self.warm, self.other, self.version = need, 0, 0, 0
+
+    pretraining = False
+
+    @property
+    def warmup_done(self) -> bool:
+        return self.warm >= self.need
+
+    def add_episode(self, obs, actions, warmup):
+        assert obs.shape == actions.shape
+        if warmup:
+            self.warm += 1
+        else:
+            self.other += 1
+
+    def train_cycle(self):
+        time.sleep(0.01)
+        self.version += 1
+        return {"dynamics_loss": 0.5, "policy_loss": 1.5, "cycle_s": 0.01, "replay_frames": 10.0 * (self.warm + self.other)}
+
+    def policy_message(self):
+        return {"kind": "stub", "n_act": 3}, {"w": np.full(3, float(self.version), np.float32)}
+
+
+def test_learner_trains_after_warmup_publishes_versions_and_answers_latest():
+    net = FakeNetwork()
+    cal = _calibration()
+    plant = _Plant(net, cal)
+    n = plant.n_act
+    k = Keys(LOOP)
+    actor = FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP))
+    replay_pub = actor.publisher(k.replay, kind="reliable")
+    policy_sub = actor.subscribe(k.policy, kind="fifo")
+    assert actor.get(k.policy_latest) == []
+    trainer = _StubTrainer(need=2)
+    with FakeBus(net, role="learner", cfg=BusConfig(loop=LOOP)) as bus:
+        svc = LearnerService(_cfg(), bus, k, max_versions=5, trainer_factory=lambda *a: trainer)
+        thread, out = _start(svc)
+        assert actor.wait_alive(k.alive("learner"), timeout_s=10)
+        assert actor.get(k.policy_latest) == []  # no reply before the first policy
+        for seq, warm in ((0, True), (1, True), (3, False)):
+            replay_pub.put(m.encode(m.ReplayChunk(loop=LOOP, seq=seq, episode=seq, first_frame=10 * seq,
+                                                  obs=np.zeros((10, n), np.float32), actions=np.zeros((10, n), np.float32),
+                                                  warmup=warm, policy_version=0)))
+        thread.join(20)
+        assert not thread.is_alive()
+    s = out["summary"]
+    assert s["versions_published"] == 5 and s["policy_version"] == 5 and s["seq_gaps"] == 1
+    assert s["warmup_episodes"] == 2 and s["replay_chunks"] == 3 and s["received_frames"] == 30
+    assert s["dynamics_loss"] == 0.5 and s["cycles"] == 5
+    got = [m.decode(x.payload, m.PolicyWeights, loop=LOOP) for x in policy_sub.drain()]
+    assert [w.policy_version for w in got] == [1, 2, 3, 4, 5]
+    assert float(got[-1].tensors["w"][0]) == 5.0
+    actor.close()
