@@ -31,7 +31,6 @@ import gc
 import json
 import logging
 import queue
-import signal
 import sys
 import threading
 import time
@@ -465,16 +464,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    cli.setup_logging(args.log_level, "actor")
-    try:
-        cfg = cli.config_from_args(args)
-    except config_mod.ConfigError as exc:
-        print(f"po4ao-actor: {exc}", file=sys.stderr)
-        return 2
-    if args.print_config:
-        print(config_mod.to_toml(cfg), end="")
-        return 0
+    parsed = cli.service_config(build_parser(), argv, "actor")
+    if isinstance(parsed, int):
+        return parsed
+    args, cfg = parsed
     if args.frames is not None and args.frames < 1:
         print("po4ao-actor: --frames must be >= 1", file=sys.stderr)
         return 2
@@ -485,18 +478,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     bus_cfg = cli.bus_config_from_args(args)
-    stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with cli.stop_on_signals() as stop:
         from po4ao.common.bus import Bus
 
         with Bus(bus_cfg, role="actor") as bus:
             service = ActorService(cfg, bus, Keys(bus_cfg.loop), controller=args.controller, frames=args.frames,
                                    wait_plant_s=args.wait_plant, wait_learner_s=args.wait_learner, stop=stop, placement=placement)
             summary = service.run()
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
     if summary is None:
         return 0 if stop.is_set() else 1  # stopped while waiting for the plant: a clean exit
     lat = (f"latency {summary['latency_us_p50']:.0f} / {summary['latency_us_p99']:.0f} / "

@@ -6,6 +6,10 @@ Bus arguments (`add_bus_args`, `bus_config_from_args`): how a service joins the 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
+import threading
+from collections.abc import Iterator
 import sys
 
 from po4ao.common.bus_types import DEFAULT_ENDPOINT
@@ -113,3 +117,37 @@ def setup_logging(level: str, service: str) -> None:
 
     logging.basicConfig(level=getattr(logging, level), stream=sys.stderr,
                         format=f"%(asctime)s {service} %(levelname)s %(name)s: %(message)s")
+
+
+# ---------------------------------------------------------------------------------------------
+# Service start-up shared by po4ao-plant, po4ao-actor and po4ao-learner
+
+
+def service_config(parser: argparse.ArgumentParser, argv: list[str] | None, service: str):
+    """Parse, set up logging and load the config: (args, cfg), or an exit code (2 on a config error,
+    0 after --print-config)."""
+    from po4ao.common import config
+
+    args = parser.parse_args(argv)
+    setup_logging(args.log_level, service)
+    try:
+        cfg = config_from_args(args)
+    except config.ConfigError as exc:
+        print(f"{parser.prog}: {exc}", file=sys.stderr)
+        return 2
+    if args.print_config:
+        print(config.to_toml(cfg), end="")
+        return 0
+    return args, cfg
+
+
+@contextlib.contextmanager
+def stop_on_signals() -> Iterator[threading.Event]:
+    """An Event set by SIGINT or SIGTERM while the block runs (the previous handlers come back after)."""
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)

@@ -28,7 +28,6 @@ import collections
 import json
 import logging
 import math
-import signal
 import sys
 import threading
 import time
@@ -409,16 +408,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    cli.setup_logging(args.log_level, "learner")
-    try:
-        cfg = cli.config_from_args(args)
-    except config_mod.ConfigError as exc:
-        print(f"po4ao-learner: {exc}", file=sys.stderr)
-        return 2
-    if args.print_config:
-        print(config_mod.to_toml(cfg), end="")
-        return 0
+    parsed = cli.service_config(build_parser(), argv, "learner")
+    if isinstance(parsed, int):
+        return parsed
+    args, cfg = parsed
     if args.max_versions is not None and args.max_versions < 1:
         print("po4ao-learner: --max-versions must be >= 1", file=sys.stderr)
         return 2
@@ -438,9 +431,7 @@ def main(argv: list[str] | None = None) -> int:
     log.info("training on %s", device)
 
     bus_cfg = cli.bus_config_from_args(args)
-    stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with cli.stop_on_signals() as stop:
         from po4ao.common.bus import Bus
 
         with Bus(bus_cfg, role="learner") as bus:
@@ -448,9 +439,6 @@ def main(argv: list[str] | None = None) -> int:
                                      checkpoint_every_s=args.checkpoint_every, max_versions=args.max_versions,
                                      wait_plant_s=args.wait_plant, stop=stop)
             summary = service.run()
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
     if summary is None:
         return 0 if stop.is_set() else 1  # stopped while waiting for the plant: a clean exit
     print(f"learner ({summary['device']}): {summary['replay_episodes']} episodes ({summary['received_frames']} frames), "

@@ -16,8 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
-import sys
 import threading
 import time
 from collections import deque
@@ -296,18 +294,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    cli.setup_logging(args.log_level, "plant")
-    try:
-        cfg = cli.config_from_args(args)
-        if args.realtime:
-            cfg.plant.mode = "realtime"
-    except config_mod.ConfigError as exc:
-        print(f"po4ao-plant: {exc}", file=sys.stderr)
-        return 2
-    if args.print_config:
-        print(config_mod.to_toml(cfg), end="")
-        return 0
+    parsed = cli.service_config(build_parser(), argv, "plant")
+    if isinstance(parsed, int):
+        return parsed
+    args, cfg = parsed
+    if args.realtime:
+        cfg.plant.mode = "realtime"
     summary_path = args.summary_json or (args.out / "summary.json" if args.out else None)
     telemetry_path = args.telemetry or (args.out / "telemetry.h5" if args.out else None)
     if args.out:
@@ -318,16 +310,13 @@ def main(argv: list[str] | None = None) -> int:
         summary_path.with_suffix(".config.toml").write_text(config_mod.to_toml(cfg))
 
     telemetry = TelemetryWriter(telemetry_path, {"config_toml": config_mod.to_toml(cfg)}) if telemetry_path else None
-    stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        if args.standalone:
-            summary = run_standalone(cfg, args.frames or 10_000, telemetry, progress=not args.no_progress, stop=stop)
-        else:
-            summary = _service(cfg, cli.bus_config_from_args(args), args.frames, args.wait_actor, telemetry, stop)
+        with cli.stop_on_signals() as stop:
+            if args.standalone:
+                summary = run_standalone(cfg, args.frames or 10_000, telemetry, progress=not args.no_progress, stop=stop)
+            else:
+                summary = _service(cfg, cli.bus_config_from_args(args), args.frames, args.wait_actor, telemetry, stop)
     finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
         if telemetry is not None:
             telemetry.close()
     print(f"{summary['scenario']}: {summary['frames']} frames at {summary['frames_per_s']:.0f} frames/s, "

@@ -186,3 +186,34 @@ def test_policy_optimisation_beats_the_best_integrator_on_a_delayed_sinusoid():
     last = float(np.mean(residual[-3 * cfg.po4ao.episode_frames :]))
     print(f"po4ao {last:.4f} vs best integrator {best:.4f} ({last / best:.2f}x), guard events {runner.guard_events}")
     assert last < 0.5 * best, (last, best, runner.guard_events)
+
+
+def test_divergence_guard_hands_the_episode_to_the_integrator_and_retries_next_episode():
+    """A policy that pushes the DM away: once the observation power stays above guard_factor x the last
+    warm-up episode's for guard_frames frames, the integrator runs the rest of the episode (recording
+    goes on) and the policy is tried again at the next episode."""
+    cfg = config.Config()
+    cfg.po4ao = _hp(episode_frames=50, warmup_episodes=2, warmup_noise=0.0, guard_factor=5.0, guard_frames=3)
+    runner = EpisodeRunner(cfg, MASK, np.eye(N_ACT), N_ACT)
+    quiet = 0.01 * np.ones(N_ACT)
+    for _ in range(2 * 50):  # warm-up at a low observation power
+        runner.step(quiet)
+        runner.take_finished()
+    assert runner.phase == "policy" and runner.reference_power == pytest.approx(1e-4)
+    trainer = Trainer(cfg.po4ao, MASK, np.eye(N_ACT), N_ACT, leak=cfg.control.leak)
+    arch, tensors = trainer.policy_message()
+    assert runner.offer_weights(arch, tensors, 1)
+    for _ in range(50):  # weights that arrive mid-episode wait for its end: this one stays on the integrator
+        runner.step(quiet)
+    rec = runner.take_finished()
+    assert rec is not None and rec.controller == "integrator" and not rec.guard_fired
+    assert runner.controller == "po4ao" and runner.policy_version == 1  # swapped at the boundary
+    loud = 10 * quiet  # power 100x the reference
+    controllers = []
+    for _ in range(50):
+        runner.step(loud)
+        controllers.append(runner.controller)
+    rec = runner.take_finished()
+    assert rec.guard_fired and runner.guard_events == 1 and rec.obs.shape == (50, N_ACT)  # recorded through the switch
+    assert controllers[:2] == ["po4ao", "po4ao"] and controllers[2] == "integrator"  # third loud frame trips it
+    assert runner.controller == "po4ao"  # next episode: the policy again
