@@ -80,7 +80,8 @@ class EpisodeRunner:
         return self.integrator.name
 
     def noise_sigma(self, episode: int) -> float:
-        """Exploration-noise rms per actuator in warm-up episode `episode` [command units]."""
+        """Exploration-noise rms per actuator in warm-up episode `episode`, before the projection on
+        the controlled modes (which keeps sqrt(n_controlled / n_act) of it) [command units]."""
         n = self.hp.warmup_episodes
         return self.hp.warmup_noise * FULL_STROKE * max(0.0, 1.0 - episode / n) if episode < n else 0.0
 
@@ -101,7 +102,11 @@ class EpisodeRunner:
         self.po4ao.push_obs(obs)
         if self._use_policy and not self._guarded:
             a = self.po4ao.step(obs)
-            if self.reference_power is not None:
+            if not np.all(np.isfinite(a)):  # broken weights: the integrator takes this frame and the episode
+                self._guarded = True
+                self.guard_events += 1
+                a = self.integrator.step(obs)
+            elif self.reference_power is not None:
                 self._guard(obs)
         else:
             a = self.integrator.step(obs)

@@ -58,6 +58,8 @@ STATUS_WINDOW = 5000
 LATENCY_RING = 1 << 16
 """Frames the latency rings keep (the summary's percentiles are over these) [frames]."""
 PENDING_WEIGHTS = 8
+RESTART_FRAMES = 100
+"""An Obs this many frames before the last one means the plant restarted (not a late duplicate)."""
 """Received PolicyWeights waiting for the frame loop to offer them; older ones beyond are dropped [-]."""
 
 
@@ -145,6 +147,7 @@ class ActorService:
         self.replay_unsendable = 0
         self.weights_received = 0
         self.weights_offered = 0
+        self.plant_restarts = 0
         self.weights_refused = 0
         self.weights_from_query = 0
         self.policy_swaps = 0
@@ -245,6 +248,7 @@ class ActorService:
             "replay_queued": self._replay_q.qsize(),
             "weights_received": self.weights_received,
             "weights_offered": self.weights_offered,
+            "plant_restarts": self.plant_restarts,
             "weights_refused": self.weights_refused,
             "policy_swaps": self.policy_swaps,
             "stale_obs": self.stale_obs,
@@ -373,6 +377,10 @@ class ActorService:
                 self.rejected_obs.add(exc.reason, str(exc))
                 continue
             frame = obs.frame
+            if frame < last_frame - RESTART_FRAMES:
+                log.warning("plant frame %d after %d: the plant restarted, following it", frame, last_frame)
+                self.plant_restarts += 1
+                last_frame = frame - 1
             if frame <= last_frame:
                 self.stale_obs += 1  # duplicate or out of order: never answered twice
                 continue

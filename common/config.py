@@ -270,6 +270,11 @@ class Config:
             raise ConfigError("control.n_controlled_modes must be in 1 .. dm.n_valid - 1 (piston is never controlled)")
         if self.dm.n_valid > self.dm.n_act_across ** 2:
             raise ConfigError("dm.n_valid exceeds the grid")
+        p = self.po4ao
+        if p.episode_frames < p.history + 2:
+            raise ConfigError(f"po4ao.episode_frames ({p.episode_frames}) must hold a training window of history + 2 = {p.history + 2} frames")
+        if p.warmup_episodes < 1 or p.history < 1 or p.horizon < 1 or p.ensemble < 1 or p.filters < 1:
+            raise ConfigError("po4ao: warmup_episodes, history, horizon, ensemble and filters must be >= 1")
         return self
 
 

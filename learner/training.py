@@ -57,11 +57,17 @@ class Trainer:
 
     # -- data --------------------------------------------------------------------------------------
     def add_episode(self, obs: np.ndarray, actions: np.ndarray, warmup: bool) -> None:
+        """Add one episode (raises ValueError when it is shorter than a training window: k + 2 frames)."""
+        if len(obs) < self.hp.history + 2:
+            raise ValueError(f"episode of {len(obs)} frames is shorter than a training window ({self.hp.history + 2})")
         self.replay.add(obs, actions, warmup)
 
     @property
     def warmup_done(self) -> bool:
-        return len(self.replay.warmup) >= self.hp.warmup_episodes
+        """All warm-up episodes are in, or (some were lost or came before this learner started) at least
+        one is and the actor has moved on to policy episodes."""
+        n = len(self.replay.warmup)
+        return n >= self.hp.warmup_episodes or (n >= 1 and len(self.replay.policy) >= 1)
 
     def _set_scales(self) -> None:
         obs = np.concatenate([o for o, _ in self.replay.warmup])

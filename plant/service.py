@@ -183,8 +183,12 @@ class PlantService:
         while not self._done():
             frame = self.loop.current.frame
             t_pub = self._publish_obs()
-            # In safe mode, or with no live actor, wait only a frame period: the loop never stalls.
-            wait = timeout if (self._actor_alive.is_set() and not self.safe_mode) else period
+            # No live actor: wait a frame period. Safe mode with a live actor: a short grace (a slow
+            # actor can still catch up and take over again) instead of the full timeout every frame.
+            if not self._actor_alive.is_set():
+                wait = period
+            else:
+                wait = timeout if not self.safe_mode else min(timeout, max(10 * period, 0.02))
             cmd = self._take_cmd(frame, wait)
             if cmd is not None:
                 self.latency_us.append((time.perf_counter_ns() - t_pub) / 1e3)
@@ -200,6 +204,8 @@ class PlantService:
         period = 1.0 / self.cfg.loop.loop_hz
         next_tick = time.perf_counter()
         held: np.ndarray | None = None
+        max_held = max(1, round(self.cfg.plant.cmd_timeout_s * self.cfg.loop.loop_hz))
+        n_held = 0  # consecutive ticks on a held command: a stalled actor keeps its token alive
         while not self._done():
             frame = self.loop.current.frame
             t_pub = self._publish_obs()
@@ -211,11 +217,15 @@ class PlantService:
                 self._set_safe_mode(False)
                 held = np.asarray(cmd.command, dtype=float)
                 command, safe = held, False
-            elif self._actor_alive.is_set() and held is not None:
+                n_held = 0
+            elif self._actor_alive.is_set() and held is not None and n_held < max_held:
                 self.dropped_frames += 1  # missed its tick: hold the last command
                 command, safe = held, False
+                n_held += 1
             else:
-                self._set_safe_mode(True, "no live actor")
+                why = "no live actor" if not self._actor_alive.is_set() else (
+                    "no command yet" if held is None and n_held == 0 else f"no command for {max_held} ticks")
+                self._set_safe_mode(True, why)
                 command, safe = self.loop.internal_command(), True
                 held = None
             # Apply at the tick, not before: the frame rate is the wall clock's.

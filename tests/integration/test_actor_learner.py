@@ -81,6 +81,7 @@ def test_plant_actor_learner_learn_over_the_bus(services, client_bus, loop_name,
     k = Keys(loop_name)
     bus = client_bus("client")
     actor_status = bus.subscribe(k.status("actor"), kind="fifo")
+    learner_status = bus.subscribe(k.status("learner"), kind="fifo")
     plant = services("plant", ["po4ao-plant", *LEARN, "--loop", loop_name, "--listen", plant_endpoint,
                                "--frames", "60000", "--wait-actor", "120", "--summary-json", str(tmp_path / "plant.json"),
                                "--no-progress"])
@@ -112,7 +113,12 @@ def test_plant_actor_learner_learn_over_the_bus(services, client_bus, loop_name,
     # it has), then the learner once that has arrived
     assert plant.stop() == 0, _log(plant)
     assert actor.stop() == 0, _log(actor)
-    time.sleep(1.0)
+    shipped = json.loads((tmp_path / "actor.json").read_text())["replay_chunks"]
+    deadline = time.monotonic() + 30  # until the learner reports every chunk the actor shipped
+    while time.monotonic() < deadline:
+        if any(st.counters.get("replay_chunks", -1) >= shipped for st in _statuses(learner_status, loop_name)):
+            break
+        time.sleep(0.2)
     assert learner.stop() == 0, _log(learner)
 
     p = json.loads((tmp_path / "plant.json").read_text())

@@ -217,3 +217,24 @@ def test_divergence_guard_hands_the_episode_to_the_integrator_and_retries_next_e
     assert rec.guard_fired and runner.guard_events == 1 and rec.obs.shape == (50, N_ACT)  # recorded through the switch
     assert controllers[:2] == ["po4ao", "po4ao"] and controllers[2] == "integrator"  # third loud frame trips it
     assert runner.controller == "po4ao"  # next episode: the policy again
+
+
+def test_trainer_refuses_short_episodes_and_trains_when_warmup_episodes_were_missed():
+    hp = _hp(warmup_episodes=4)
+    trainer = Trainer(hp, MASK, np.eye(N_ACT), N_ACT, leak=1.0)
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="shorter than a training window"):
+        trainer.add_episode(rng.standard_normal((hp.history + 1, N_ACT)), rng.standard_normal((hp.history + 1, N_ACT)), True)
+    trainer.add_episode(rng.standard_normal((50, N_ACT)), rng.standard_normal((50, N_ACT)), warmup=True)
+    assert not trainer.warmup_done  # 1 of 4 warm-up episodes, no policy episode yet
+    # the other warm-up episodes were lost (or came before this learner started): the actor has moved on
+    trainer.add_episode(rng.standard_normal((50, N_ACT)), rng.standard_normal((50, N_ACT)), warmup=False)
+    assert trainer.warmup_done
+    assert np.isfinite(trainer.train_cycle()["dynamics_loss"])
+
+
+def test_config_rejects_po4ao_settings_that_cannot_train():
+    with pytest.raises(config.ConfigError, match="training window"):
+        config.load("tiny", ["po4ao.episode_frames=10", "po4ao.history=16"])
+    with pytest.raises(config.ConfigError, match="warmup_episodes"):
+        config.load("tiny", ["po4ao.warmup_episodes=0"])
