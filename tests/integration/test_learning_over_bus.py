@@ -5,6 +5,7 @@ strong wind and a tip/tilt vibration; after warm-up and training PO4AO's residua
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -48,8 +49,9 @@ def test_po4ao_beats_the_best_integrator_over_the_bus(services, loop_name, plant
     plant = services("plant", ["po4ao-plant", *common, "--listen", plant_endpoint, "--frames", str(FRAMES),
                                "--wait-actor", "120", "--telemetry", str(tmp_path / "po4ao.h5"),
                                "--summary-json", str(tmp_path / "plant.json")])
-    learner = services("learner", ["po4ao-learner", *common, "--connect", plant_endpoint, "--cpu", "1", "--device", "cpu"])
-    actor = services("actor", ["po4ao-actor", *common, "--connect", plant_endpoint, "--cpu", "0",
+    cpus = sorted(os.sched_getaffinity(0))  # the actor on one core, the learner on another where there are two
+    learner = services("learner", ["po4ao-learner", *common, "--connect", plant_endpoint, "--cpu", str(cpus[-1]), "--device", "cpu"])
+    actor = services("actor", ["po4ao-actor", *common, "--connect", plant_endpoint, "--cpu", str(cpus[0]),
                                "--summary-json", str(tmp_path / "actor.json")])
     assert plant.wait(900) == 0, plant.output()
     actor.stop()
