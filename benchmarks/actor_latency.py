@@ -22,8 +22,7 @@ from __future__ import annotations
 
 import os
 
-for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-    os.environ.setdefault(var, "1")
+from machine import cpu_name  # noqa: F401 - first: sets one BLAS/numba thread before numpy loads
 
 import argparse  # noqa: E402
 import datetime  # noqa: E402
@@ -41,16 +40,6 @@ from po4ao.common.geometry import DMGeometry  # noqa: E402
 from po4ao.common.networks import Policy, make_arch, modal_filter, policy_tensors  # noqa: E402
 
 N_ACROSS, N_VALID, N_CONTROLLED = 17, 241, 209
-
-
-def cpu_name() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def percentiles(ns: np.ndarray) -> tuple[float, float, float]:

@@ -28,6 +28,8 @@ for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse  # noqa: E402
 import datetime  # noqa: E402
 import platform  # noqa: E402
+
+from machine import cpu_name  # noqa: E402 - after the thread settings above (it sets only unset ones)
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -39,16 +41,6 @@ from po4ao.common.geometry import DMGeometry  # noqa: E402
 from po4ao.learner.training import Trainer  # noqa: E402
 
 N_ACROSS, N_VALID, N_CONTROLLED = 17, 241, 209
-
-
-def cpu_name() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def measure(history: int, filters: int, ensemble: int | None, cycles: int, device: str) -> tuple[list[float], float, dict]:

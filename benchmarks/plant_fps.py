@@ -10,27 +10,15 @@ from __future__ import annotations
 
 import os
 
-for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-    os.environ.setdefault(var, "1")
+from machine import cpu_name  # noqa: F401 - first: sets one BLAS/numba thread before numpy loads
 
 import argparse  # noqa: E402
 import datetime  # noqa: E402
-import platform  # noqa: E402
 import time  # noqa: E402
 
 from po4ao.common import config  # noqa: E402
 from po4ao.plant.runner import PlantLoop  # noqa: E402
 from po4ao.plant.sim.system import AOSystem  # noqa: E402
-
-
-def cpu_name() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def measure(scenario: str, model: str, frames: int, decimation: int) -> tuple[float, float]:
