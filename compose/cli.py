@@ -6,6 +6,13 @@ import argparse
 import sys
 
 
+SERVICES = {
+    "plant": "the simulated AO plant",
+    "actor": "PO4AO in the control loop",
+    "learner": "trains the models, publishes versioned policy weights",
+}
+
+
 def _scenarios(args: argparse.Namespace) -> int:
     from po4ao.common import config
 
@@ -34,7 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(prog="po4ao", description="PO4AO: reinforcement-learning control for adaptive optics over Zenoh.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    sub.add_parser("plant", help="the simulated AO plant (same as po4ao-plant; see po4ao plant --help)", add_help=False)
+    for name, what in SERVICES.items():
+        sub.add_parser(name, help=f"{what} (same as po4ao-{name}; see po4ao {name} --help)", add_help=False)
     sub.add_parser("scenarios", help="list the scenario presets").set_defaults(func=_scenarios)
     c = sub.add_parser("config", help="print the effective config of a scenario with overrides",
                        formatter_class=argparse.RawDescriptionHelpFormatter, epilog=cli.config_epilog())
@@ -45,10 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if argv and argv[0] == "plant":
-        from po4ao.plant.service import main as plant_main
+    if argv and argv[0] in SERVICES:
+        import importlib
 
-        return plant_main(argv[1:])
+        return importlib.import_module(f"po4ao.{argv[0]}.service").main(argv[1:])
     args = build_parser().parse_args(argv)
     return args.func(args)
 
