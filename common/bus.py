@@ -59,6 +59,7 @@ from typing import Any, Callable
 import zenoh
 
 from po4ao.common.bus_types import (
+    HandleOwner,
     BusError,
     DEFAULT_ENDPOINT,
     DEFAULT_SIZE,
@@ -268,7 +269,7 @@ def _close_open_buses() -> None:
 # The bus
 
 
-class Bus:
+class Bus(HandleOwner):
     """One Zenoh session with the project's conventions. A context manager; `close()` undeclares
     everything it declared and closes the session.
 
@@ -280,9 +281,7 @@ class Bus:
         self.role = check_role(role)
         self.loop = check_loop(cfg.loop)
         self.cfg = cfg
-        self._lock = threading.Lock()
-        self._handles: dict[int, Handle] = {}
-        self._closed = False
+        self._init_handles()
         zcfg = zenoh_config(cfg, role=role)
         try:
             self._session = zenoh.open(zcfg)
@@ -301,9 +300,6 @@ class Bus:
         """This session's Zenoh id (hex string), as seen in `Sample.source`."""
         return self._zid
 
-    @property
-    def closed(self) -> bool:
-        return self._closed
 
     def peers(self) -> set[str]:
         """Zids of the Zenoh nodes (peers and routers) this session has a direct link to (diagnostics)."""
@@ -311,45 +307,18 @@ class Bus:
         info = self._session.info
         return {str(z) for z in info.peers_zid()} | {str(z) for z in info.routers_zid()}
 
-    def _track(self, h: Handle) -> Handle:
-        with self._lock:
-            if self._closed:
-                h.close()
-                raise RuntimeError("bus is closed")
-            self._handles[id(h)] = h
-        h._on_close.append(self._untrack)
-        return h
 
-    def _untrack(self, h: Handle) -> None:
-        with self._lock:
-            self._handles.pop(id(h), None)
 
-    def _check_open(self) -> None:
-        if self._closed:
-            raise RuntimeError("bus is closed")
 
     def close(self) -> None:
         """Undeclare everything (newest first) and close the session; idempotent."""
-        with self._lock:
-            if self._closed:
-                return
-            self._closed = True
-            handles = list(self._handles.values())
-        for h in reversed(handles):
-            try:
-                h.close()
-            except Exception:  # noqa: BLE001 - keep closing the rest
-                log.exception("closing %r failed", h)
+        if not self._close_handles():
+            return
         try:
             self._session.close()
         finally:
             _OPEN_BUSES.discard(self)
 
-    def __enter__(self) -> "Bus":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def __repr__(self) -> str:
         return f"<Bus {self.role} loop={self.loop!r} zid={self._zid}{' closed' if self._closed else ''}>"

@@ -325,6 +325,56 @@ def check_publisher_kind(kind: str) -> str:
 # The interface both buses implement
 
 
+class HandleOwner:
+    """What Bus and FakeBus share: every handle they declare is tracked and closed with them."""
+
+    def _init_handles(self) -> None:
+        self._lock = threading.Lock()
+        self._handles: dict[int, Handle] = {}
+        self._closed = False
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def _track(self, h: Handle) -> Handle:
+        with self._lock:
+            if self._closed:
+                h.close()
+                raise RuntimeError("bus is closed")
+            self._handles[id(h)] = h
+        h._on_close.append(self._untrack)
+        return h
+
+    def _untrack(self, h: Handle) -> None:
+        with self._lock:
+            self._handles.pop(id(h), None)
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError("bus is closed")
+
+    def _close_handles(self) -> bool:
+        """Mark closed and close every handle, newest first; False when it was already closed."""
+        with self._lock:
+            if self._closed:
+                return False
+            self._closed = True
+            handles = list(self._handles.values())
+        for h in reversed(handles):
+            try:
+                h.close()
+            except Exception:  # noqa: BLE001 - keep closing the rest
+                log.exception("closing %r failed", h)
+        return True
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 @runtime_checkable
 class BusLike(Protocol):
     """What services need from a bus; `Bus` (Zenoh) and `FakeBus` (in-process) both provide it."""

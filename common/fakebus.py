@@ -31,6 +31,7 @@ import weakref
 from typing import Callable
 
 from po4ao.common.bus_types import (
+    HandleOwner,
     DEFAULT_SIZE,
     Handle,
     Publisher,
@@ -153,7 +154,7 @@ class FakeNetwork:
             self._watchers.pop(i, None)
 
 
-class FakeBus:
+class FakeBus(HandleOwner):
     """`Bus` in one process: same methods, same return types (see the module docstring)."""
 
     def __init__(self, network: FakeNetwork, *, role: str, cfg: BusConfig | None = None) -> None:
@@ -162,9 +163,7 @@ class FakeBus:
         self.loop = check_loop(self.cfg.loop)
         self.network = network
         self._zid = uuid.uuid4().hex
-        self._lock = threading.Lock()
-        self._handles: dict[int, Handle] = {}
-        self._closed = False
+        self._init_handles()
         network._buses.add(self)
 
     @property
@@ -172,53 +171,22 @@ class FakeBus:
         """This bus's id (hex string), as seen in `Sample.source`."""
         return self._zid
 
-    @property
-    def closed(self) -> bool:
-        return self._closed
 
     def peers(self) -> set[str]:
         """Zids of the other open buses on the network (everyone is linked to everyone here)."""
         self._check_open()
         return {b.zid for b in list(self.network._buses) if b is not self and not b.closed}
 
-    def _track(self, h: Handle) -> Handle:
-        with self._lock:
-            if self._closed:
-                h.close()
-                raise RuntimeError("bus is closed")
-            self._handles[id(h)] = h
-        h._on_close.append(self._untrack)
-        return h
 
-    def _untrack(self, h: Handle) -> None:
-        with self._lock:
-            self._handles.pop(id(h), None)
 
-    def _check_open(self) -> None:
-        if self._closed:
-            raise RuntimeError("bus is closed")
 
     def close(self) -> None:
         """Undeclare everything (newest first); idempotent. Tokens vanish for the watchers."""
-        with self._lock:
-            if self._closed:
-                return
-            self._closed = True
-            handles = list(self._handles.values())
-        for h in reversed(handles):
-            try:
-                h.close()
-            except Exception:  # noqa: BLE001
-                log.exception("closing %r failed", h)
+        self._close_handles()
 
     kill = close
     """A crashed process: for the others it is the same as a close."""
 
-    def __enter__(self) -> "FakeBus":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def __repr__(self) -> str:
         return f"<FakeBus {self.role} loop={self.loop!r} zid={self._zid}{' closed' if self._closed else ''}>"

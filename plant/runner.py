@@ -95,25 +95,15 @@ class PlantLoop:
         return self.current
 
     def _record(self, f: Frame, command: np.ndarray, safe_mode: bool) -> None:
-        r = self._rows
-        r["residual_nm"].append(f.residual_nm)
-        r["open_loop_nm"].append(f.open_loop_nm)
-        r["oracle_nm"].append(f.oracle_nm)
-        r["strehl"].append(f.strehl)
-        r["n_saturated"].append(f.n_saturated)
-        r["safe_mode"].append(safe_mode)
+        row = {"residual_nm": f.residual_nm, "open_loop_nm": f.open_loop_nm, "oracle_nm": f.oracle_nm,
+               "strehl": f.strehl, "n_saturated": f.n_saturated, "safe_mode": safe_mode}
+        for k, v in row.items():
+            self._rows[k].append(v)
         self.safe_mode_frames += safe_mode
         if self.telemetry is not None:
             tm = self._tm
-            tm["frame"].append(f.frame)
-            tm["obs"].append(f.obs)
-            tm["command"].append(command)
-            tm["residual_nm"].append(f.residual_nm)
-            tm["open_loop_nm"].append(f.open_loop_nm)
-            tm["oracle_nm"].append(f.oracle_nm)
-            tm["strehl"].append(f.strehl)
-            tm["n_saturated"].append(f.n_saturated)
-            tm["safe_mode"].append(safe_mode)
+            for k, v in {**row, "frame": f.frame, "obs": f.obs, "command": command}.items():
+                tm[k].append(v)
             tm["residual_modes_nm"].append(self.system.modal_coefficients(self.system.last_residual))
             if f.psf is not None:
                 tm["psf"].append(self.system.science.cut(f.psf))
