@@ -5,12 +5,6 @@ from __future__ import annotations
 import numpy as np
 
 
-def second_half(x: np.ndarray) -> np.ndarray:
-    """The frames after the first half (closed-loop statistics skip the convergence)."""
-    x = np.asarray(x)
-    return x[len(x) // 2 :]
-
-
 def rms_over_time(rms_per_frame: np.ndarray) -> float:
     """Time-averaged rms: sqrt(mean over frames of the per-frame variance) [same unit]."""
     x = np.asarray(rms_per_frame, dtype=float)
@@ -24,6 +18,7 @@ def gap_closed(controller_nm: float, reference_nm: float, oracle_nm: float) -> f
 
 
 def modal_variance(modes_nm: np.ndarray) -> np.ndarray:
-    """Variance of each modal coefficient over frames (frames, modes) -> (modes,) [nm^2]."""
+    """Residual power of each modal coefficient, mean square over frames (frames, modes) -> (modes,)
+    [nm^2]. The mean square, not the variance about the mean: a static residual is an error too."""
     m = np.asarray(modes_nm, dtype=float)
-    return m.var(axis=0)
+    return np.mean(m * m, axis=0)

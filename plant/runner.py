@@ -16,7 +16,7 @@ import numpy as np
 
 from po4ao.common import config as config_mod
 from po4ao.common.integrator import Integrator
-from po4ao.common.metrics import rms_over_time, second_half
+from po4ao.common.metrics import rms_over_time
 from po4ao.common.telemetry import TelemetryWriter
 
 from .sim.system import AOSystem, Frame
@@ -27,18 +27,24 @@ log = logging.getLogger("po4ao.plant")
 class PlantLoop:
     """Steps an `AOSystem`; keeps the figures of every frame and, when asked, writes telemetry.
 
-    `frames` (when known) fixes the run length, so the long-exposure PSF is taken over the second
-    half, as the closed-loop statistics are.
+    The closed-loop statistics and the long-exposure PSF are taken from frame `stats_from` on:
+    by default the second half of `frames` (when known), so the convergence is skipped; an
+    experiment sets it to the first frame of its evaluation window, the same for every controller.
     """
 
-    def __init__(self, system: AOSystem, frames: int | None = None, telemetry: TelemetryWriter | None = None):
+    def __init__(self, system: AOSystem, frames: int | None = None, telemetry: TelemetryWriter | None = None,
+                 stats_from: int | None = None):
         self.system = system
         self.frames = frames
+        if stats_from is not None and frames is not None and not 0 <= stats_from < frames:
+            raise ValueError(f"stats_from {stats_from} is outside the run's {frames} frames")
+        self.stats_from = stats_from if stats_from is not None else (frames // 2 if frames is not None else 0)
+        """First frame of the summary statistics and the long exposure [frames]."""
         cfg = system.cfg
         self.integrator = Integrator(system.geometry.n_valid, cfg.control.gain, cfg.control.leak)
         """The internal (RTC) integrator: standalone controller and safe mode."""
         self.telemetry = telemetry
-        self._rows: dict[str, list[float]] = {k: [] for k in ("residual_nm", "open_loop_nm", "oracle_nm", "strehl", "n_saturated", "safe_mode")}
+        self._rows: dict[str, list[float]] = {k: [] for k in ("residual_nm", "open_loop_nm", "oracle_nm", "strehl", "n_saturated", "safe_mode", "policy_version")}
         self.safe_mode_frames = 0
         self.current: Frame | None = None
         self._t0 = time.perf_counter()
@@ -49,7 +55,8 @@ class PlantLoop:
         s = self.system
         n_act, n_modes = s.geometry.n_valid, s.calibration.modal_basis.shape[1]
         crop = s.science.crop
-        tw.group("plant", {"config_toml": config_mod.to_toml(s.cfg), "loop_hz": s.cfg.loop.loop_hz, "delay_frames": s.delay})
+        tw.group("plant", {"config_toml": config_mod.to_toml(s.cfg), "loop_hz": s.cfg.loop.loop_hz, "delay_frames": s.delay,
+                          "stats_from": self.stats_from})
         self._tm = {
             "frame": tw.stream("plant", "frame", (), np.int64, "frame", "Frame number t"),
             "obs": tw.stream("plant", "obs", (n_act,), np.float32, "DM command units", "Reconstructed residual o_t = C (s_t - s_ref)"),
@@ -60,6 +67,8 @@ class PlantLoop:
             "strehl": tw.stream("plant", "strehl", (), np.float32, "1", "Marechal Strehl estimate at the science wavelength"),
             "n_saturated": tw.stream("plant", "n_saturated", (), np.int32, "actuators", "Actuators clamped this frame"),
             "safe_mode": tw.stream("plant", "safe_mode", (), np.uint8, "bool", "Command from the plant's internal integrator (no actor command)"),
+            "policy_version": tw.stream("plant", "policy_version", (), np.int32, "version",
+                                        "Policy that made the command (0: an integrator, the actor's or the plant's)"),
             "residual_modes_nm": tw.stream("plant", "residual_modes_nm", (n_modes,), np.float32, "nm", "True residual on the KL modes"),
             "psf": tw.stream("plant", "psf", (crop, crop), np.float32, "fraction of flux", "Science PSF cut-outs (decimated)"),
             "psf_frame": tw.stream("plant", "psf_frame", (), np.int64, "frame", "Frame of each PSF cut-out"),
@@ -81,22 +90,24 @@ class PlantLoop:
         assert self.current is not None
         return self.integrator.step(self.current.obs)
 
-    def advance(self, command: np.ndarray, safe_mode: bool = False) -> Frame:
-        """Record the current frame with the command v_t that answers it, then step to the next frame."""
+    def advance(self, command: np.ndarray, safe_mode: bool = False, policy_version: int = 0) -> Frame:
+        """Record the current frame with the command v_t that answers it (made by `policy_version`,
+        0 for an integrator), then step to the next frame."""
         f = self.current
         assert f is not None
         # Safe mode continues from the last applied command, whoever computed it.
         if not safe_mode:
             self.integrator.reset(command)
-        self._record(f, command, safe_mode)
-        if self.frames is not None and f.frame + 1 == self.frames // 2:
-            self.system.science.reset()  # long exposure over the second half
+        self._record(f, command, safe_mode, policy_version)
+        if self.n_recorded == self.stats_from:
+            self.system.science.reset()  # the long exposure covers the statistics window only
         self.current = self.system.step(command)
         return self.current
 
-    def _record(self, f: Frame, command: np.ndarray, safe_mode: bool) -> None:
+    def _record(self, f: Frame, command: np.ndarray, safe_mode: bool, policy_version: int) -> None:
         row = {"residual_nm": f.residual_nm, "open_loop_nm": f.open_loop_nm, "oracle_nm": f.oracle_nm,
-               "strehl": f.strehl, "n_saturated": f.n_saturated, "safe_mode": safe_mode}
+               "strehl": f.strehl, "n_saturated": f.n_saturated, "safe_mode": safe_mode,
+               "policy_version": 0 if safe_mode else policy_version}
         for k, v in row.items():
             self._rows[k].append(v)
         self.safe_mode_frames += safe_mode
@@ -114,8 +125,8 @@ class PlantLoop:
         return len(self._rows["residual_nm"])
 
     def summary(self) -> dict[str, Any]:
-        """Figures of the run so far (closed-loop statistics over the second half)."""
-        r = {k: np.asarray(v, dtype=float) for k, v in self._rows.items()}
+        """Figures of the run so far (closed-loop statistics from frame `stats_from` on)."""
+        r = {k: np.asarray(v, dtype=float)[self.stats_from:] for k, v in self._rows.items()}
         s = self.system
         wall = time.perf_counter() - self._t0
         n = self.n_recorded
@@ -124,15 +135,17 @@ class PlantLoop:
             "scenario": s.cfg.name,
             "wfs_model": s.cfg.wfs.model,
             "frames": n,
+            "stats_from": self.stats_from,
             "frames_per_s": n / wall if wall > 0 else float("nan"),
-            "residual_nm_rms": rms_over_time(second_half(r["residual_nm"])),
-            "open_loop_nm_rms": rms_over_time(second_half(r["open_loop_nm"])),
-            "oracle_nm_rms": rms_over_time(second_half(r["oracle_nm"])),
+            "residual_nm_rms": rms_over_time(r["residual_nm"]),
+            "open_loop_nm_rms": rms_over_time(r["open_loop_nm"]),
+            "oracle_nm_rms": rms_over_time(r["oracle_nm"]),
             "strehl_1450": s.science.strehl(le),
             "peak_intensity": s.science.peak_intensity(le),
-            "strehl_marechal_mean": float(np.mean(second_half(r["strehl"]))) if n else float("nan"),
+            "strehl_marechal_mean": float(np.mean(r["strehl"])) if r["strehl"].size else float("nan"),
             "saturation_fraction": s.dm.n_saturated / max(s.dm.n_applied, 1),
             "safe_mode_frames": int(self.safe_mode_frames),
+            "safe_mode_frames_in_stats": int(r["safe_mode"].sum()),
             "photons_per_frame": s.photons,
             "science_wavelength_nm": s.cfg.science.wavelength_nm,
             "gain": s.cfg.control.gain,
@@ -146,7 +159,7 @@ class PlantLoop:
         out = self.summary()
         if self.telemetry is not None:
             sci = self.system.science
-            self.telemetry.write("plant", "long_exposure", sci.cut(sci.long_exposure()).astype(np.float32), "fraction of flux", "Long-exposure PSF (second half)")
+            self.telemetry.write("plant", "long_exposure", sci.cut(sci.long_exposure()).astype(np.float32), "fraction of flux", "Long-exposure PSF over the statistics window (from frame stats_from)")
             self.telemetry.write("plant", "diffraction_limited", sci.cut(sci.diffraction_limited).astype(np.float32), "fraction of flux", "Diffraction-limited PSF")
             self.telemetry.group("plant").attrs["summary_json"] = json.dumps(out)
             self.telemetry.flush()
@@ -159,11 +172,12 @@ def run_standalone(
     telemetry: TelemetryWriter | None = None,
     progress: bool = True,
     stop: threading.Event | None = None,
+    stats_from: int | None = None,
 ) -> dict[str, Any]:
     """Closed loop on the plant's internal integrator, no bus: `frames` frames from reset (or until `stop`)."""
     from tqdm import tqdm
 
-    loop = PlantLoop(AOSystem(cfg), frames=frames, telemetry=telemetry)
+    loop = PlantLoop(AOSystem(cfg), frames=frames, telemetry=telemetry, stats_from=stats_from)
     loop.reset()
     with tqdm(total=frames, desc=f"{cfg.name} closed loop", unit="frame", disable=not progress, mininterval=0.5) as bar:
         for i in range(frames):

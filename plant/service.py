@@ -194,7 +194,7 @@ class PlantService:
                 self.latency_us.append((time.perf_counter_ns() - t_pub) / 1e3)
                 self.cmd_frames += 1
                 self._set_safe_mode(False)
-                self.loop.advance(np.asarray(cmd.command, dtype=float))
+                self.loop.advance(np.asarray(cmd.command, dtype=float), policy_version=_policy_in_loop(cmd))
             else:
                 self._set_safe_mode(True, "no live actor" if not self._actor_alive.is_set() else f"no command within {wait:.3f} s")
                 self.loop.advance(self.loop.internal_command(), safe_mode=True)
@@ -204,6 +204,7 @@ class PlantService:
         period = 1.0 / self.cfg.loop.loop_hz
         next_tick = time.perf_counter()
         held: np.ndarray | None = None
+        held_version = 0
         max_held = max(1, round(self.cfg.plant.cmd_timeout_s * self.cfg.loop.loop_hz))
         n_held = 0  # consecutive ticks on a held command: a stalled actor keeps its token alive
         while not self._done():
@@ -216,6 +217,7 @@ class PlantService:
                 self.cmd_frames += 1
                 self._set_safe_mode(False)
                 held = np.asarray(cmd.command, dtype=float)
+                held_version = _policy_in_loop(cmd)
                 command, safe = held, False
                 n_held = 0
             elif self._actor_alive.is_set() and held is not None and n_held < max_held:
@@ -232,7 +234,7 @@ class PlantService:
             while (now := time.perf_counter()) < deadline:
                 if deadline - now > 2e-4:
                     time.sleep(deadline - now - 1e-4)
-            self.loop.advance(command, safe_mode=safe)
+            self.loop.advance(command, safe_mode=safe, policy_version=held_version)
             next_tick = deadline if time.perf_counter() - deadline < period else time.perf_counter()
             self._publish_status()
 
@@ -276,6 +278,11 @@ class PlantService:
         return out
 
 
+def _policy_in_loop(cmd: Cmd) -> int:
+    """The policy version that made `cmd`, 0 when an integrator did (warm-up, divergence guard)."""
+    return int(cmd.policy_version) if cmd.controller == "po4ao" else 0
+
+
 # ---------------------------------------------------------------------------------------------
 # Command line
 
@@ -295,6 +302,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--frames", type=int, default=None, metavar="N", help="stop after N frames (default: standalone 10000, service: run until stopped)")
     g.add_argument("--realtime", action="store_true", help="tick on the wall clock (same as --set plant.mode=realtime)")
     g.add_argument("--wait-actor", type=float, default=60.0, metavar="S", help="lockstep: wait up to S seconds for a live actor before frame 0 (default 60)")
+    g.add_argument("--stats-from", type=int, default=None, metavar="FRAME",
+                   help="first frame of the summary statistics and the long-exposure PSF (default: half of --frames)")
     g.add_argument("--out", type=Path, default=None, metavar="DIR", help="write config.toml, summary.json and telemetry.h5 into DIR")
     g.add_argument("--summary-json", type=Path, default=None, metavar="PATH", help="write the run's summary (residual, Strehl, ...) as JSON")
     g.add_argument("--telemetry", type=Path, default=None, metavar="PATH", help="write per-frame telemetry (HDF5)")
@@ -323,9 +332,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with cli.stop_on_signals() as stop:
             if args.standalone:
-                summary = run_standalone(cfg, args.frames or 10_000, telemetry, progress=not args.no_progress, stop=stop)
+                summary = run_standalone(cfg, args.frames or 10_000, telemetry, progress=not args.no_progress, stop=stop,
+                                         stats_from=args.stats_from)
             else:
-                summary = _service(cfg, cli.bus_config_from_args(args), args.frames, args.wait_actor, telemetry, stop)
+                summary = _service(cfg, cli.bus_config_from_args(args), args.frames, args.wait_actor, telemetry, stop,
+                                   args.stats_from)
     finally:
         if telemetry is not None:
             telemetry.close()
@@ -340,12 +351,14 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _service(cfg, bus_cfg, frames: int | None, wait_actor_s: float, telemetry, stop: threading.Event) -> dict[str, Any]:
+def _service(cfg, bus_cfg, frames: int | None, wait_actor_s: float, telemetry, stop: threading.Event,
+             stats_from: int | None = None) -> dict[str, Any]:
     from po4ao.common.bus import Bus
 
     system = AOSystem(cfg)
     with Bus(bus_cfg, role="plant") as bus:
-        service = PlantService(PlantLoop(system, frames=frames, telemetry=telemetry), bus, bus_cfg, frames, wait_actor_s)
+        service = PlantService(PlantLoop(system, frames=frames, telemetry=telemetry, stats_from=stats_from), bus, bus_cfg,
+                               frames, wait_actor_s)
         service.stop = stop
         return service.run()
 
