@@ -1,1 +1,8 @@
-"""po4ao.analysis."""
+"""po4ao.analysis: telemetry metrics, controller comparison, figures and the experiment report."""
+
+from .compare import check_same_turbulence, compare, jsonable
+from .report import write_report
+from .telemetry_metrics import Telemetry, controller_metrics, episode_residuals, load, modal_psd, tilt_psd
+
+__all__ = ["Telemetry", "load", "controller_metrics", "modal_psd", "tilt_psd", "episode_residuals",
+           "check_same_turbulence", "compare", "jsonable", "write_report"]

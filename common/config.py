@@ -179,6 +179,8 @@ class PlantConfig:
     """Seed of every random process of the plant (turbulence, noise, vibrations) [-]."""
     cmd_timeout_s: float = 1.0
     """Lockstep: wait this long for a command before the internal integrator takes the frame [s]."""
+    paced: bool = False
+    """Lockstep: never step faster than loop.loop_hz, so a learner trains as much per frame as on sky."""
     status_period_s: float = 1.0
     """Time between status messages [s]."""
 

@@ -11,6 +11,10 @@ SERVICES = {
     "actor": "PO4AO in the control loop",
     "learner": "trains the models, publishes versioned policy weights",
 }
+COMMANDS = {
+    "run": ("po4ao.compose.run", "the paper's comparison in one command: integrator vs PO4AO on identical turbulence, then the report"),
+    "up": ("po4ao.compose.up", "start plant, actor and learner for live use; Ctrl-C stops them"),
+}
 
 
 def _scenarios(args: argparse.Namespace) -> int:
@@ -41,6 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(prog="po4ao", description="PO4AO: reinforcement-learning control for adaptive optics over Zenoh.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (_, what) in COMMANDS.items():
+        sub.add_parser(name, help=f"{what} (see po4ao {name} --help)", add_help=False)
     for name, what in SERVICES.items():
         sub.add_parser(name, help=f"{what} (same as po4ao-{name}; see po4ao {name} --help)", add_help=False)
     sub.add_parser("scenarios", help="list the scenario presets").set_defaults(func=_scenarios)
@@ -53,10 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if argv and argv[0] in SERVICES:
+    if argv and (argv[0] in SERVICES or argv[0] in COMMANDS):
         import importlib
 
-        return importlib.import_module(f"po4ao.{argv[0]}.service").main(argv[1:])
+        module = COMMANDS[argv[0]][0] if argv[0] in COMMANDS else f"po4ao.{argv[0]}.service"
+        return importlib.import_module(module).main(argv[1:])
     args = build_parser().parse_args(argv)
     return args.func(args)
 

@@ -49,6 +49,8 @@ log = logging.getLogger("po4ao.learner")
 
 DEVICES = ("auto", "cpu", "cuda")
 """Values of --device."""
+HISTORY_CYCLES = 100_000
+"""Training cycles the summary's learning curve keeps (the newest) [cycles]."""
 
 
 def resolve_device(choice: str) -> str:
@@ -142,6 +144,9 @@ class LearnerService:
         self.checkpoints_saved = 0
         self.last_stats: dict[str, float] = {}
         self.cycle_s_total = 0.0
+        self.history: collections.deque[dict[str, Any]] = collections.deque(maxlen=HISTORY_CYCLES)
+        """One row per training cycle (the learning curve of the run's summary)."""
+        self._t_start = time.monotonic()
         self._last_checkpoint = time.monotonic()
 
     # -- receive thread -----------------------------------------------------------------------------
@@ -349,11 +354,14 @@ class LearnerService:
                          "training" if self.cycles or t.version else
                          f"pre-training ({self.cfg.po4ao.pretrain_cycles} cycles) before the first policy")
             self.state = "pretraining" if t.pretraining else "training"
-            before = t.version
+            before, pretraining = t.version, t.pretraining
             stats = t.train_cycle()  # one cycle a call (pre-training too), so a stop request is seen between cycles
             self.cycles += 1
             self.last_stats = dict(stats)
             self.cycle_s_total += float(stats.get("cycle_s", 0.0))
+            self.history.append({"cycle": self.cycles, "version": int(t.version), "t_s": time.monotonic() - self._t_start,
+                                 "pretraining": bool(pretraining),
+                                 **{k: float(stats[k]) for k in ("dynamics_loss", "policy_loss", "cycle_s", "replay_frames") if k in stats}})
             if t.version == before:
                 continue  # still pre-training: nothing to publish yet
             self._publish_policy(policy_pub)
@@ -374,6 +382,7 @@ class LearnerService:
         out.update(self.counters())
         if self.cycles:
             out["cycle_s_mean"] = self.cycle_s_total / self.cycles
+        out["history"] = list(self.history)
         return out
 
 

@@ -154,9 +154,11 @@ class PlantLoop:
         }
         return out
 
-    def finish(self) -> dict[str, Any]:
-        """The summary, also stored in the telemetry file with the long-exposure PSF; call once at the end."""
+    def finish(self, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+        """The summary (with `extra`, e.g. the service's counters), also stored in the telemetry file
+        with the long-exposure PSF; call once at the end."""
         out = self.summary()
+        out.update(extra or {})
         if self.telemetry is not None:
             sci = self.system.science
             self.telemetry.write("plant", "long_exposure", sci.cut(sci.long_exposure()).astype(np.float32), "fraction of flux", "Long-exposure PSF over the statistics window (from frame stats_from)")

@@ -2,7 +2,8 @@
 
 Over the bus, every frame the plant publishes `Obs` on `plant/obs` and takes the answering `Cmd` from
 `actor/cmd`:
-- lockstep (default): it waits for the command of frame t before stepping (deterministic for a seed);
+- lockstep (default): it waits for the command of frame t before stepping (deterministic for a seed;
+  `plant.paced` also holds it to loop_hz, so a learner beside it trains as much per frame as on sky);
   no command within `plant.cmd_timeout_s` (or no live actor) and the internal integrator takes the
   frame (safe mode), which it leaves as soon as an actor's command for the current frame arrives;
 - realtime: it ticks on the wall clock at `loop.loop_hz`; a command that misses its tick is a dropped
@@ -180,7 +181,12 @@ class PlantService:
     def _run_lockstep(self) -> None:
         timeout = self.cfg.plant.cmd_timeout_s
         period = 1.0 / self.cfg.loop.loop_hz
+        next_step = time.perf_counter()
         while not self._done():
+            if self.cfg.plant.paced:
+                # at most loop_hz; a frame that took longer is not made up by a burst
+                next_step = max(next_step + period, time.perf_counter())
+                _sleep_until(next_step)
             frame = self.loop.current.frame
             t_pub = self._publish_obs()
             # No live actor: wait a frame period. Safe mode with a live actor: a short grace (a slow
@@ -230,10 +236,7 @@ class PlantService:
                 self._set_safe_mode(True, why)
                 command, safe = self.loop.internal_command(), True
                 held = None
-            # Apply at the tick, not before: the frame rate is the wall clock's.
-            while (now := time.perf_counter()) < deadline:
-                if deadline - now > 2e-4:
-                    time.sleep(deadline - now - 1e-4)
+            _sleep_until(deadline)  # apply at the tick, not before: the frame rate is the wall clock's
             self.loop.advance(command, safe_mode=safe, policy_version=held_version)
             next_tick = deadline if time.perf_counter() - deadline < period else time.perf_counter()
             self._publish_status()
@@ -271,11 +274,16 @@ class PlantService:
         self._seq["status"] += 1
 
     def summary(self) -> dict[str, Any]:
-        out = self.loop.finish()
-        out.update({k: v for k, v in self.counters().items() if k not in ("residual_nm", "saturated_actuators")})
-        out["mode"] = self.cfg.plant.mode
-        out["loop"] = self.keys.loop
-        return out
+        extra: dict[str, Any] = {k: v for k, v in self.counters().items() if k not in ("residual_nm", "saturated_actuators")}
+        extra.update(mode=self.cfg.plant.mode, loop=self.keys.loop, paced=bool(self.cfg.plant.paced))
+        return self.loop.finish(extra)
+
+
+def _sleep_until(t: float) -> None:
+    """Sleep to perf_counter() == t: the OS sleep to 0.1 ms before, then spin (sleep overshoots)."""
+    while (now := time.perf_counter()) < t:
+        if t - now > 2e-4:
+            time.sleep(t - now - 1e-4)
 
 
 def _policy_in_loop(cmd: Cmd) -> int:

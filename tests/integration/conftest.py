@@ -1,47 +1,16 @@
-"""Fixtures that run real service processes on free loopback ports with unique loop names."""
+"""The integration harness: real service processes (`po4ao.compose.children.Child`, the supervisor's
+own) on free loopback ports with unique loop names, a bus client for assertions, the children's logs
+printed when a test fails, and every child stopped at the end whatever happened."""
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
 import uuid
-from pathlib import Path
 
 import pytest
 
 from po4ao.common.bus import Bus, endpoint, free_port
 from po4ao.common.config import BusConfig
-
-
-class Service:
-    """A service started as a real process; its output goes to a log file shown when a test fails."""
-
-    def __init__(self, args: list[str], log: Path):
-        self.args = args
-        self.log = log
-        self._fh = open(log, "wb")
-        self.proc = subprocess.Popen(args, stdout=self._fh, stderr=subprocess.STDOUT, start_new_session=True)
-
-    def wait(self, timeout: float) -> int:
-        return self.proc.wait(timeout)
-
-    def stop(self, sig: int = signal.SIGTERM, timeout: float = 10.0) -> int | None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(5)
-        self._fh.close()
-        return self.proc.returncode
-
-    def output(self) -> str:
-        if not self._fh.closed:
-            self._fh.flush()
-        return self.log.read_text(errors="replace")
+from po4ao.compose.children import Child, console_script
 
 
 @pytest.fixture
@@ -58,18 +27,17 @@ def plant_endpoint() -> str:
 def services(request, tmp_path):
     """Start services with `start(name, [console script args...])`; all are stopped at the end, and
     their logs printed when the test failed."""
-    started: list[tuple[str, Service]] = []
+    started: list[tuple[str, Child]] = []
 
-    def start(name: str, argv: list[str]) -> Service:
-        exe = Path(sys.executable).with_name(argv[0])
-        svc = Service([str(exe), *argv[1:]], tmp_path / f"{name}.log")
+    def start(name: str, argv: list[str]) -> Child:
+        svc = Child(name, [console_script(argv[0]), *argv[1:]], tmp_path / f"{name}.log")
         started.append((name, svc))
         return svc
 
     yield start
     failed = getattr(request.node, "rep_call", None) is not None and request.node.rep_call.failed
     for name, svc in started:
-        svc.stop()
+        svc.stop(timeout=10.0)
         if failed:
             print(f"----- {name} log -----\n{svc.output()[-6000:]}")
 

@@ -23,6 +23,21 @@ def test_every_command_has_help(script):
         assert "atmosphere.seeing_arcsec" in out.stdout  # the config keys and their docs are the epilog
 
 
+@pytest.mark.parametrize("command", ["run", "up"])
+def test_supervisor_commands_document_every_option(command):
+    from po4ao.compose import run, up
+
+    out = subprocess.run([str(BIN / "po4ao"), command, "--help"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.startswith(f"usage: po4ao {command}")
+    cls = {"run": run.RunOptions, "up": up.UpOptions}[command]
+    docs = config.field_docs(cls)
+    flat = " ".join(out.stdout.split())
+    for name, doc in docs.items():  # every option, with its docstring as the help
+        assert "--" + name.replace("_", "-") in out.stdout, name
+        assert " ".join(doc.split())[:40] in flat, name
+    assert "--scenario" in out.stdout and "--out" in out.stdout and "atmosphere.seeing_arcsec" in out.stdout
+
+
 def test_print_config_round_trips_and_bad_overrides_fail_clearly():
     out = subprocess.run([str(BIN / "po4ao"), "config", "--scenario", "papyrus-night2-hd177809", "--set", "control.gain=0.55"],
                          capture_output=True, text=True, timeout=60, check=True)

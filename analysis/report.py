@@ -1,0 +1,138 @@
+"""An experiment's report: summary numbers, PNG figures in `figures/` and `report.md` in the run folder."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from . import figures
+from .compare import compare, is_integrator, load_all
+from .telemetry_metrics import Telemetry
+
+log = logging.getLogger("po4ao.analysis")
+
+FIGURES_DIR = "figures"
+
+
+def write_report(run_dir: str | Path, telemetry: Mapping[str, str | Path | Telemetry],
+                 learner_history: Sequence[Mapping[str, Any]] | None = None, meta: Mapping[str, Any] | None = None,
+                 reference: str = "integrator", candidate: str = "po4ao") -> dict[str, Any]:
+    """Compare the controllers, draw the figures, write `run_dir/report.md`; return the summary.
+
+    Parameters
+    ----------
+    run_dir : the run folder (figures go to run_dir/figures/)
+    telemetry : {label: telemetry.h5 path} ("integrator", "integrator-gX.XX", "po4ao")
+    learner_history : the learner's per-cycle records (cycle, version, t_s [s], dynamics_loss,
+        policy_loss, cycle_s [s], replay_frames, pretraining), for the learning curve
+    meta : free-form protocol facts printed in the report (frames, eval_from, loop, command, ...)
+
+    Returns
+    -------
+    The `compare` summary (JSON-serialisable) plus "figures": {name: path relative to run_dir}.
+    Raises ValueError if the runs did not see the same turbulence.
+    """
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    runs = _ordered(load_all(telemetry), reference, candidate)
+    summary = compare(runs, reference, candidate)
+    fig_dir = run_dir / FIGURES_DIR
+    per = summary["controllers"]
+    first = next(iter(runs.values()))
+    jobs: list[tuple[str, str, Callable[[Path], Path]]] = [
+        ("psf.png", "Long-exposure PSFs at the science wavelength over the evaluation window (log scale, one colour "
+         "scale), with the diffraction-limited PSF; titles give the Strehl ratio.",
+         lambda p: figures.psf_figure(runs, {k: per[k]["strehl_1450"] or 0.0 for k in runs}, p)),
+        ("modal_variance.png", "Residual mean square per KL mode over the evaluation window (the true residual "
+         "projected on the modes)" + (f"; below, {candidate} / {reference}." if reference in runs and candidate in runs else "."),
+         lambda p: figures.modal_variance_figure({k: per[k]["modal_variance"] for k in runs}, p, first.n_controlled,
+                                                 reference, candidate)),
+        ("tilt_psd.png", "Temporal PSD (Welch, fs = loop rate) of the tip-tilt residual, KL modes 0 and 1 summed "
+         "(its integral is the tip-tilt variance), evaluation window.",
+         lambda p: figures.tilt_psd_figure(runs, p)),
+        ("residual_time.png", "Residual rms over the whole run (running rms over 100 frames); the evaluation window "
+         "is shaded, the oracle (zero-delay noise-free fit) dashed.",
+         lambda p: figures.residual_time_figure(runs, p)),
+    ]
+    if candidate in runs:
+        jobs.append(("learning_curve.png", f"{candidate} residual per episode vs loop time, by phase (integrator "
+                     "warm-up, policy, or guard fallback), with the reference integrator's"
+                     + ("; below, the learner's losses vs its wall-clock time." if learner_history else "."),
+                     lambda p: figures.learning_curve_figure(runs[candidate], p, runs.get(reference), learner_history,
+                                                             candidate_label=candidate, reference_label=reference)))
+    written: dict[str, str] = {}
+    failed: dict[str, str] = {}
+    for name, _caption, draw in jobs:
+        try:
+            draw(fig_dir / name)
+            written[name] = f"{FIGURES_DIR}/{name}"
+        except Exception as exc:  # a figure must not cost the summary of a long run
+            log.exception("figure %s failed", name)
+            failed[name] = f"{type(exc).__name__}: {exc}"
+    summary["figures"] = written
+    if failed:
+        summary["figures_failed"] = failed
+    captions = {name: caption for name, caption, _ in jobs}
+    (run_dir / "report.md").write_text(_markdown(summary, first, meta or {}, captions, reference, candidate))
+    log.info("report written to %s (%d figures)", run_dir / "report.md", len(written))
+    return summary
+
+
+def _ordered(runs: dict[str, Telemetry], reference: str, candidate: str) -> dict[str, Telemetry]:
+    """Candidate first, then the reference, then the scan, then anything else (the paper's table order)."""
+    def rank(k: str) -> tuple[int, str]:
+        return (0 if k == candidate else 1 if k == reference else 2 if is_integrator(k) else 3, k)
+    return {k: runs[k] for k in sorted(runs, key=rank)}
+
+
+def _fmt(x: Any, spec: str, scale: float = 1.0) -> str:
+    return "-" if x is None else format(x * scale, spec)
+
+
+def _markdown(s: dict[str, Any], first: Telemetry, meta: Mapping[str, Any], captions: Mapping[str, str],
+              reference: str, candidate: str) -> str:
+    per = s["controllers"]
+    eval_s = s["eval_frames"] / s["loop_hz"] if s["loop_hz"] else float("nan")
+    lines = [f"# PO4AO experiment: scenario `{s['scenario']}`", "", "## Protocol", ""]
+    lines.append(
+        f"Every controller ran on the same turbulence (scenario `{s['scenario']}`, plant seed {s['seed']}, "
+        f"checked: same config, frames and open-loop residual): {s['frames']} frames at {s['loop_hz']:g} Hz, "
+        f"loop delay {s['delay_frames']} frames. Figures of merit are taken over the evaluation window, frames "
+        f">= {s['stats_from']} ({s['eval_frames']} frames, {eval_s:.1f} s of loop time); Strehl and peak "
+        f"intensity from the long-exposure PSF at {first.config().science.wavelength_nm:g} nm over that window. "
+        f"Controllers: {', '.join(f'`{k}`' for k in per)}.")
+    if meta:
+        lines += [""] + [f"- {k}: `{v}`" if "command" in str(k).lower() or "cmd" in str(k).lower() else f"- {k}: {v}"
+                         for k, v in meta.items()]
+    lines += ["", "## Results", "",
+              "| method | Strehl at 1450 nm [%] | peak intensity [fraction of flux] | relative peak intensity "
+              f"(to {candidate}) | residual [nm rms] | tip-tilt [nm rms] | safe-mode frames |",
+              "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for k, m in per.items():
+        rel = "-" if k == candidate else _fmt(m.get("relative_peak_intensity"), ".2f")
+        lines.append(f"| {k} | {_fmt(m['strehl_1450'], '.1f', 100)} | {_fmt(m['peak_intensity'], '.4f')} | {rel} | "
+                     f"{_fmt(m['residual_nm_rms'], '.1f')} | {_fmt(m['tip_tilt_nm_rms'], '.1f')} | {m['safe_mode_frames_eval']} |")
+    lines.append(f"| oracle (fitting floor) | - | - | - | {_fmt(s['oracle_nm_rms'], '.1f')} | - | - |")
+    lines += ["", f"Open loop: {_fmt(s['open_loop_nm_rms'], '.1f')} nm rms."]
+    if s["gap_closed"] is not None or s["strehl_ratio"] is not None:
+        lines.append(
+            f"{candidate} vs {reference}: Strehl ratio {_fmt(s['strehl_ratio'], '.2f')}, residual variance ratio "
+            f"{_fmt(s['variance_ratio'], '.3f')}, gap closed {_fmt(s['gap_closed'], '.1f', 100)} % of the "
+            f"{reference}-to-oracle residual variance.")
+    if s.get("best_integrator"):
+        lines.append(f"Best integrator of the gain scan: `{s['best_integrator']}` "
+                     f"({_fmt(per[s['best_integrator']]['residual_nm_rms'], '.1f')} nm rms); {candidate} closes "
+                     f"{_fmt(s['gap_closed_vs_best'], '.1f', 100)} % of its gap to the oracle.")
+    lat = [(k, m) for k, m in per.items() if "latency_us_p50" in m or "dropped_frames" in m]
+    if lat:
+        lines += ["", "| method | latency p50 [us] | latency p99 [us] | dropped frames |", "| --- | ---: | ---: | ---: |"]
+        lines += [f"| {k} | {_fmt(m.get('latency_us_p50'), '.0f')} | {_fmt(m.get('latency_us_p99'), '.0f')} | "
+                  f"{m.get('dropped_frames', '-')} |" for k, m in lat]
+    lines += ["", "## Figures", ""]
+    for name, rel in s["figures"].items():
+        lines += [f"![{name}]({rel})", "", f"*{captions[name]}*", ""]
+    for name, err in s.get("figures_failed", {}).items():
+        lines += [f"Figure {name} failed: {err}", ""]
+    return "\n".join(lines).rstrip() + "\n"

@@ -1,0 +1,138 @@
+"""What `po4ao run` and `po4ao up` share: the services' command lines, core placement, and a
+bus session that watches the services' liveliness tokens and status messages."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+from po4ao.common.bus import Bus, endpoint, free_port
+from po4ao.common.config import BusConfig
+from po4ao.common.keys import Keys
+from po4ao.common.messages import MessageError, Status, decode
+
+from .children import ChildFailed, Children, console_script
+
+SERVICES = ("plant", "actor", "learner")
+
+
+def new_loop_name(prefix: str = "run") -> str:
+    """A loop name no other run on the network uses."""
+    return f"{prefix}-{uuid.uuid4().hex[:8]}"
+
+
+def core_plan() -> dict[str, int | None]:
+    """Cores for the services: the actor on the first core of this process's affinity and the learner
+    on the last, where there are two or more; the plant is left to the scheduler. (Pinning the plant
+    beside the actor starved the plant's Zenoh threads under the actor's SCHED_FIFO until the link's
+    lease expired: measured on this 2-core machine.)"""
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        return {"plant": None, "actor": None, "learner": None}
+    return {"plant": None, "actor": cpus[0], "learner": cpus[-1]}
+
+
+def service_argv(service: str, config_path: Path, loop: str, listen: str | None, connect: list[str],
+                 extra: list[str] = (), sets: list[str] = ()) -> list[str]:
+    """The command line of one service on the run's effective config file."""
+    argv = [console_script(f"po4ao-{service}"), "--scenario", str(config_path), "--loop", loop]
+    for s in sets:
+        argv += ["--set", s]
+    if listen:
+        argv += ["--listen", listen]
+    for ep in connect:
+        argv += ["--connect", ep]
+    return argv + list(extra)
+
+
+def start_services(children: Children, *, controller: str, config_path: Path, loop: str, endpoint: str,
+                   connect: list[str], logs: Path, label: str, cores: dict[str, int | None], wait_s: float,
+                   sets: list[str] = (), plant: list[str] = (), actor: list[str] = (), learner: list[str] = ()) -> tuple[str, ...]:
+    """Start the plant (listening on `endpoint`), the learner (controller 'po4ao' only) and the actor
+    (connecting to it and to `connect`), each with its extra arguments; returns the services started.
+    The actor waits for the plant's calibration and, with PO4AO, for the learner; the lockstep plant
+    waits for the actor before frame 0."""
+    everyone = [endpoint, *connect]
+    children.start("plant", service_argv("plant", config_path, loop, endpoint, connect, sets=sets,
+                                         extra=["--wait-actor", str(wait_s), "--no-progress", *plant]),
+                   logs / f"plant-{label}.log", cpu=cores["plant"])
+    started: tuple[str, ...] = ("plant", "actor")
+    if controller == "po4ao":
+        started += ("learner",)
+        pin = ["--cpu", str(cores["learner"])] if cores["learner"] is not None else []
+        children.start("learner", service_argv("learner", config_path, loop, None, everyone, sets=sets,
+                                               extra=["--wait-plant", str(wait_s), *pin, *learner]),
+                       logs / f"learner-{label}.log")
+    pin = ["--cpu", str(cores["actor"])] if cores["actor"] is not None else []
+    wait_learner = ["--wait-learner", str(wait_s)] if controller == "po4ao" else []
+    children.start("actor", service_argv("actor", config_path, loop, None, everyone, sets=sets,
+                                         extra=["--controller", controller, "--wait-plant", str(wait_s), *wait_learner, *pin, *actor]),
+                   logs / f"actor-{label}.log")
+    return started
+
+
+class Watch:
+    """The supervisor's own bus session: liveliness of the services and their latest Status."""
+
+    def __init__(self, loop: str, connect: list[str]):
+        self.keys = Keys(loop)
+        self.bus = Bus(BusConfig(loop=loop, connect=list(connect)), role="client")
+        self.alive: dict[str, threading.Event] = {s: threading.Event() for s in SERVICES}
+        self.status: dict[str, Status] = {}
+        self._lock = threading.Lock()
+        for s in SERVICES:
+            self.bus.watch_liveliness(self.keys.alive(s), lambda key, up, s=s: self._on_alive(s, up))
+            self.bus.subscribe_callback(self.keys.status(s), self._on_status)
+
+    def _on_alive(self, service: str, up: bool) -> None:
+        (self.alive[service].set if up else self.alive[service].clear)()
+
+    def _on_status(self, sample: Any) -> None:
+        try:
+            st = decode(sample.payload, Status, loop=self.keys.loop)
+        except MessageError:
+            return  # not ours to count: the services count what they receive
+        with self._lock:
+            self.status[st.service] = st
+
+    def latest(self, service: str) -> Status | None:
+        with self._lock:
+            return self.status.get(service)
+
+    def counter(self, service: str, name: str, default: float = 0.0) -> float:
+        st = self.latest(service)
+        return float(st.counters.get(name, default)) if st is not None else default
+
+    def wait_alive(self, services: tuple[str, ...], children: Children, stop: threading.Event, timeout_s: float) -> bool:
+        """Wait for the liveliness token of each service (children checked meanwhile); False if stopped.
+        Raises ChildFailed for a child that dies, TimeoutError after `timeout_s`."""
+        deadline = time.monotonic() + timeout_s
+        while not all(self.alive[s].is_set() for s in services):
+            if stop.wait(0.1):
+                return False
+            children.check("while starting")
+            if time.monotonic() > deadline:
+                missing = [s for s in services if not self.alive[s].is_set()]
+                raise TimeoutError(f"no liveliness token from {', '.join(missing)} after {timeout_s:.0f} s")
+        return True
+
+    def close(self) -> None:
+        self.bus.close()
+
+    def __enter__(self) -> "Watch":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def plant_endpoint() -> str:
+    """A free loopback endpoint for a plant to listen on."""
+    return endpoint(free_port())
+
+
+__all__ = ["SERVICES", "ChildFailed", "Watch", "core_plan", "new_loop_name", "plant_endpoint", "service_argv", "start_services"]

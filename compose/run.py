@@ -1,0 +1,338 @@
+"""`po4ao run`: the paper's comparison in one command.
+
+For each controller, a fresh plant, actor (and, for PO4AO, learner) run as separate processes on a
+free loopback port under the run's own loop name, on identical turbulence: the same config and seed,
+the same frames. The integrator runs at `reference_gain` (and, with --gain-scan, at each scan gain);
+PO4AO runs its warm-up, pre-training and training, then the evaluation frames with the policy still
+adapting. Every controller is judged on the same evaluation window: the last `eval_frames` frames.
+
+The run folder:
+    config.toml            the effective config every service ran
+    run.json               the protocol: frames, window, loop, children's command lines and exits
+    telemetry/<label>.h5   per controller: observations, commands, residuals, modes, PSFs (HDF5)
+    services/*.json        each service's own summary (counters, latencies, the learning history)
+    logs/*.log             each service's log
+    summary.json, report.md, figures/*.png   the comparison (po4ao.analysis.report)
+
+Any child dying makes the run stop everything and exit 1, naming the child and quoting its log;
+Ctrl-C (or SIGTERM) stops everything cleanly and exits 130.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from po4ao.common import cli
+from po4ao.common import config as config_mod
+
+from .children import ChildFailed, Children, describe_exit
+from .launch import Watch, core_plan, new_loop_name, plant_endpoint, start_services
+
+log = logging.getLogger("po4ao.compose")
+
+INTEGRATOR = "integrator"
+PO4AO = "po4ao"
+
+
+@dataclass
+class RunOptions:
+    """`po4ao run`: the integrator and PO4AO on identical turbulence, then the report."""
+
+    train_episodes: int = 40
+    """PO4AO's episodes after warm-up and before the evaluation window (pre-training and training) [episodes]."""
+    eval_episodes: int = 10
+    """Episodes of the evaluation window, the last of every controller's run [episodes]."""
+    reference_gain: float = 0.4
+    """Gain of the reference integrator (the paper's on-sky setting) [-]."""
+    gain_scan: list[float] = field(default_factory=list)
+    """Extra integrator gains to run, besides the reference (--gain-scan alone: 0.2 0.3 0.5 0.6 0.7 0.8) [-]."""
+    skip_integrator: bool = False
+    """Run PO4AO only (no comparison in the report)."""
+    skip_po4ao: bool = False
+    """Run the integrator(s) only."""
+    paced: bool = True
+    """Hold PO4AO's lockstep loop to loop.loop_hz, as on sky (off: as fast as the processes go)."""
+    learner_device: str = "auto"
+    """Where the learner trains: auto (CUDA if present), cpu or cuda."""
+    loop: str = ""
+    """Loop name (default: a fresh run-XXXXXXXX, so runs on one network never mix)."""
+    connect: list[str] = field(default_factory=list)
+    """Extra Zenoh endpoints every service connects to (e.g. a router shared with a viewer)."""
+    start_timeout_s: float = 180.0
+    """Longest wait for the services' liveliness tokens [s]."""
+
+
+DEFAULT_SCAN = [0.2, 0.3, 0.5, 0.6, 0.7, 0.8]
+
+
+@dataclass
+class Phase:
+    """One controller's run."""
+
+    label: str
+    controller: str
+    gain: float
+
+
+def plan_frames(cfg: config_mod.Config, opts: RunOptions) -> tuple[int, int]:
+    """(frames per controller, first frame of the evaluation window)."""
+    ep = cfg.po4ao.episode_frames
+    train = (cfg.po4ao.warmup_episodes + opts.train_episodes) * ep
+    return train + opts.eval_episodes * ep, train
+
+
+def phases(opts: RunOptions) -> list[Phase]:
+    out = []
+    if not opts.skip_integrator:
+        out.append(Phase(INTEGRATOR, "integrator", opts.reference_gain))
+        out += [Phase(f"{INTEGRATOR}-g{g:.2f}", "integrator", g) for g in opts.gain_scan if abs(g - opts.reference_gain) > 1e-9]
+    if not opts.skip_po4ao:
+        out.append(Phase(PO4AO, "po4ao", opts.reference_gain))
+    return out
+
+
+class Experiment:
+    """Runs the phases one after the other, then the analysis."""
+
+    def __init__(self, cfg: config_mod.Config, opts: RunOptions, out: Path, progress: bool = True, argv: list[str] | None = None):
+        self.cfg = cfg
+        self.opts = opts
+        self.out = out
+        self.progress = progress
+        self.loop = opts.loop or new_loop_name()
+        self.frames, self.eval_from = plan_frames(cfg, opts)
+        self.cores = core_plan()
+        self.stop = threading.Event()
+        self.record: dict[str, Any] = {
+            "scenario": cfg.name, "loop": self.loop, "frames": self.frames, "eval_from": self.eval_from,
+            "eval_frames": self.frames - self.eval_from, "episode_frames": cfg.po4ao.episode_frames,
+            "warmup_episodes": cfg.po4ao.warmup_episodes, "options": dataclasses.asdict(opts),
+            "cores": self.cores, "command": argv, "phases": {},
+        }
+
+    # -- files ------------------------------------------------------------------------------------
+    def _write_record(self) -> None:
+        (self.out / "run.json").write_text(json.dumps(self.record, indent=2) + "\n")
+
+    def telemetry_path(self, label: str) -> Path:
+        return self.out / "telemetry" / f"{label}.h5"
+
+    # -- one controller ------------------------------------------------------------------------------
+    def run_phase(self, ph: Phase) -> dict[str, Any]:
+        out, loop = self.out, self.loop
+        ep = plant_endpoint()
+        connect = [ep, *self.opts.connect]
+        # PO4AO's loop is paced to loop_hz: the learner then gets the training time per frame it would
+        # have on sky. The integrators learn nothing and run as fast as lockstep goes.
+        sets = [f"control.gain={ph.gain}", f"plant.paced={'true' if ph.controller == 'po4ao' and self.opts.paced else 'false'}"]
+        rec: dict[str, Any] = {"controller": ph.controller, "gain": ph.gain, "endpoint": ep, "children": {}}
+        self.record["phases"][ph.label] = rec
+        with Children() as children, Watch(loop, connect) as watch:
+            svc = out / "services"
+            wanted = start_services(
+                children, controller=ph.controller, config_path=out / "config.toml", loop=loop, endpoint=ep,
+                connect=self.opts.connect, logs=out / "logs", label=ph.label, cores=self.cores,
+                wait_s=self.opts.start_timeout_s, sets=sets,
+                plant=["--frames", str(self.frames), "--stats-from", str(self.eval_from),
+                       "--telemetry", str(self.telemetry_path(ph.label)), "--summary-json", str(svc / f"plant-{ph.label}.json")],
+                actor=["--summary-json", str(svc / f"actor-{ph.label}.json")],
+                learner=["--device", self.opts.learner_device, "--summary-json", str(svc / f"learner-{ph.label}.json"),
+                         "--checkpoint", str(svc / f"learner-{ph.label}.ckpt")])
+            plant = children.running[0]
+            rec["children"] = {c.name: {"pid": c.pid, "argv": c.argv} for c in children.running}
+            self._write_record()
+            log.info("%s: services starting (loop %s, plant on %s)", ph.label, loop, ep)
+            if not watch.wait_alive(wanted, children, self.stop, self.opts.start_timeout_s):
+                return rec
+            log.info("%s: %s alive", ph.label, ", ".join(wanted))
+            t0 = time.monotonic()
+            self._follow(ph, plant, children, watch)
+            rec["wall_s"] = time.monotonic() - t0
+            if self.stop.is_set():
+                return rec
+            rec["exits"] = {"plant": plant.wait(5)} | children.stop_all()
+            for name, code in rec["exits"].items():
+                if code != 0:
+                    raise RuntimeError(f"{ph.label}: {name} {describe_exit(code)} when asked to stop; see {out / 'logs'}")
+        self._write_record()
+        return rec
+
+    def _follow(self, ph: Phase, plant, children: Children, watch: Watch) -> None:
+        """Until the plant has run its frames: a progress bar from the services' status messages."""
+        from tqdm import tqdm
+
+        with tqdm(total=self.frames, desc=ph.label, unit="frame", disable=not self.progress, mininterval=0.5,
+                  dynamic_ncols=True) as bar:
+            while plant.poll() is None:
+                if self.stop.wait(0.25):
+                    return
+                children.check(f"during the {ph.label} run", allow=(plant,))
+                frames = int(watch.counter("plant", "frames"))
+                bar.update(max(0, frames - bar.n))
+                bar.set_postfix_str(self._phase_text(ph, watch, frames), refresh=False)
+            children.check(f"during the {ph.label} run", allow=(plant,))
+            bar.update(self.frames - bar.n)
+
+    def _phase_text(self, ph: Phase, watch: Watch, frames: int) -> str:
+        parts = []
+        if frames >= self.eval_from:
+            parts.append("evaluation")
+        actor = watch.latest("actor")
+        if actor is not None:
+            parts.append(actor.state)
+            if ph.controller == "po4ao":
+                parts.append(f"policy v{int(actor.counters.get('policy_version', 0))}")
+        learner = watch.latest("learner")
+        if learner is not None and ph.controller == "po4ao":
+            parts.append(f"learner {learner.state}")
+        plant = watch.latest("plant")
+        if plant is not None:
+            parts.append(f"{plant.counters.get('residual_nm', 0.0):.0f} nm")
+        return ", ".join(parts)
+
+    # -- everything ---------------------------------------------------------------------------------
+    def run(self) -> dict[str, Any] | None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "config.toml").write_text(config_mod.to_toml(self.cfg))
+        self._write_record()
+        for ph in phases(self.opts):
+            self.run_phase(ph)
+            if self.stop.is_set():
+                return None
+        return self.analyse()
+
+    def analyse(self) -> dict[str, Any]:
+        from po4ao.analysis.report import write_report
+
+        telemetry = {label: self.telemetry_path(label) for label in self.record["phases"]}
+        history = None
+        learner_json = self.out / "services" / f"learner-{PO4AO}.json"
+        if learner_json.exists():
+            history = json.loads(learner_json.read_text()).get("history")
+        meta = {k: self.record[k] for k in ("scenario", "loop", "frames", "eval_from", "eval_frames", "episode_frames", "warmup_episodes")}
+        meta["command"] = " ".join(self.record["command"] or [])
+        summary = write_report(self.out, telemetry, learner_history=history, meta=meta)
+        summary["run"] = meta
+        (self.out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+        return summary
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line
+
+
+def add_options(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
+    """One --flag per field of the options dataclass `cls`, its docstring as the help."""
+    docs = config_mod.field_docs(cls)
+    g = parser.add_argument_group(cls.__name__.removesuffix("Options").lower() or "options", cls.__doc__)
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        help_ = docs.get(f.name, "")
+        if isinstance(default, bool):
+            g.add_argument(flag, action=argparse.BooleanOptionalAction if default else "store_true", default=default, help=help_)
+        elif isinstance(default, list):
+            elem = float if f.type in ("list[float]",) else str
+            g.add_argument(flag, type=elem, action="append", default=None, metavar="VALUE", help=f"{help_} Repeatable.")
+        else:
+            metavar = {int: "N", float: "X"}.get(type(default), "VALUE")
+            g.add_argument(flag, type=type(default), default=default, metavar=metavar,
+                           help=f"{help_} (default: {default!r})" if default != "" else help_)
+
+
+def options_from_args(args: argparse.Namespace, cls: type) -> Any:
+    values = {}
+    for f in dataclasses.fields(cls):
+        if hasattr(args, f.name):
+            v = getattr(args, f.name)
+            values[f.name] = v if v is not None else (f.default_factory() if f.default is dataclasses.MISSING else f.default)  # type: ignore[misc]
+    return cls(**values)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="po4ao run",
+        description="Run the paper's comparison on one scenario: the integrator at gain 0.4 (optionally a gain "
+        "scan) and PO4AO (warm-up, training, evaluation) on identical turbulence, each as plant + actor "
+        "(+ learner) processes over Zenoh on loopback; then write the run folder with telemetry, "
+        "summary.json and report.md.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=cli.config_epilog(),
+    )
+    cli.add_config_args(p)
+    add_options(p, RunOptions, skip=("gain_scan",))
+    p.add_argument("--gain-scan", nargs="*", type=float, default=None, metavar="GAIN",
+                   help=config_mod.field_docs(RunOptions)["gain_scan"])
+    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="run folder (default: runs/<scenario>-<date>-<time>)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    cli.add_log_args(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[2:] if argv is None else argv
+    parsed = cli.service_config(build_parser(), argv, "run")
+    if isinstance(parsed, int):
+        return parsed
+    args, cfg = parsed
+    opts = options_from_args(args, RunOptions)
+    if args.gain_scan is not None:
+        opts.gain_scan = list(args.gain_scan) or list(DEFAULT_SCAN)
+    if opts.skip_integrator and opts.skip_po4ao:
+        print("po4ao run: --skip-integrator and --skip-po4ao leave nothing to run", file=sys.stderr)
+        return 2
+    if opts.loop:
+        try:
+            from po4ao.common.keys import check_loop
+
+            check_loop(opts.loop)
+        except ValueError as exc:
+            print(f"po4ao run: --loop: {exc}", file=sys.stderr)
+            return 2
+    out = args.out or Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    exp = Experiment(cfg, opts, out, progress=not args.no_progress, argv=["po4ao", "run", *argv])
+    log.info("run folder %s: %s, %d frames per controller, evaluation from frame %d, loop %s",
+             out, ", ".join(ph.label for ph in phases(opts)), exp.frames, exp.eval_from, exp.loop)
+    with cli.stop_on_signals() as stop:
+        exp.stop = stop
+        try:
+            summary = exp.run()
+        except ChildFailed as exc:
+            print(f"po4ao run: {exc}", file=sys.stderr)
+            print(f"po4ao run: stopped; logs in {out / 'logs'}", file=sys.stderr)
+            return 1
+        except (TimeoutError, RuntimeError) as exc:
+            print(f"po4ao run: {exc}", file=sys.stderr)
+            return 1
+    if summary is None:
+        print(f"po4ao run: interrupted; the services are stopped, partial run in {out}", file=sys.stderr)
+        return 130
+    print(format_summary(summary))
+    print(f"report: {out / 'report.md'}")
+    return 0
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    lines = []
+    for label, c in summary.get("controllers", {}).items():
+        lines.append(f"{label:18s} Strehl {100 * (c.get('strehl_1450') or 0):6.2f} %   residual {c.get('residual_nm_rms') or float('nan'):6.1f} nm rms")
+    if summary.get("oracle_nm_rms") is not None:
+        lines.append(f"{'oracle':18s}                   residual {summary['oracle_nm_rms']:6.1f} nm rms")
+    for key in ("strehl_ratio", "relative_peak_intensity", "gap_closed"):
+        if summary.get(key) is not None:
+            lines.append(f"{key}: {summary[key]:.3f}")
+    return "\n".join(lines)
+
+
+__all__ = ["RunOptions", "Experiment", "build_parser", "main", "plan_frames", "phases"]
