@@ -140,7 +140,7 @@ def test_two_runs_on_one_network_never_see_each_others_messages(tmp_path):
         assert actor["rejected_obs"] == 0 and actor["stale_obs"] == 0 and actor["frames"] == FRAMES
         assert actor["rejected_weights"] == 0 and actor["weights_refused"] == 0
         assert learner["rejected_chunks"] == 0 and learner["seq_gaps"] == 0
-        assert learner["chunks_received"] == actor["replay_chunks"] == FRAMES // 200
+        assert learner["replay_chunks"] == actor["replay_chunks"] == FRAMES // 200
 
 
 @pytest.mark.parametrize("victim", ["actor", "learner"])
