@@ -45,6 +45,7 @@ from po4ao.common.affinity import AffinityError
 from po4ao.common.integrator import Integrator
 from po4ao.common.keys import Keys
 from po4ao.common.messages import Cmd, MessageError, Obs, PolicyWeights, ReplayChunk, decode, encode
+from po4ao.common.rerun_log import ColumnBuffer, Recorder, add_rerun_args, target_from_args
 from po4ao.common.servicekit import LatencyRing, Rejections, StatusPublisher, fetch_calibration
 
 from .pinning import place_actor
@@ -58,9 +59,13 @@ STATUS_WINDOW = 5000
 LATENCY_RING = 1 << 16
 """Frames the latency rings keep (the summary's percentiles are over these) [frames]."""
 PENDING_WEIGHTS = 8
+"""Received PolicyWeights waiting for the frame loop to offer them; older ones beyond are dropped [-]."""
 RESTART_FRAMES = 100
 """An Obs this many frames before the last one means the plant restarted (not a late duplicate)."""
-"""Received PolicyWeights waiting for the frame loop to offer them; older ones beyond are dropped [-]."""
+RERUN_COLUMNS = ("latency_us", "step_us", "policy_version", "po4ao_in_loop", "warmup")
+"""Per-frame values the actor buffers for rerun (sent as columns between episodes, plus jitter_us)."""
+RERUN_MAX_FRAMES = 4000
+"""Frames buffered at most before a send when episodes are longer [frames]."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -120,7 +125,8 @@ class ActorService:
 
     def __init__(self, cfg: config_mod.Config, bus: Any, keys: Keys, controller: str = "po4ao",
                  frames: int | None = None, wait_plant_s: float = 60.0, wait_learner_s: float = 0.0, stop: threading.Event | None = None,
-                 runner_factory: Callable[..., Any] | None = None, placement: dict | None = None):
+                 runner_factory: Callable[..., Any] | None = None, placement: dict | None = None,
+                 recorder: Recorder | None = None):
         self.cfg = cfg
         self.bus = bus
         self.keys = keys
@@ -160,6 +166,9 @@ class ActorService:
         self._pending_lock = threading.Lock()
         self._replay_q: queue.Queue = queue.Queue()
         self._replay_seq = 0
+        self.rerun = recorder or Recorder("actor", None)
+        self._rr = ColumnBuffer(RERUN_COLUMNS, min(max(int(cfg.po4ao.episode_frames), 1), RERUN_MAX_FRAMES))
+        self._rr_q: queue.Queue = queue.Queue()
 
     # -- weights (bus callback thread: decode here, off the per-frame path) ----------------------
     def _on_weights(self, sample) -> None:
@@ -225,6 +234,21 @@ class ActorService:
             log.debug("episode %d shipped: %d frames from frame %d, warm-up %s, policy %d, guard %s",
                       rec.episode, rec.obs.shape[0], rec.first_frame, rec.warmup, rec.policy_version,
                       getattr(rec, "guard_fired", False))
+
+    # -- rerun (sender thread: the per-frame path only stores into a preallocated buffer) ---------
+    def _rerun_sender(self) -> None:
+        while (batch := self._rr_q.get()) is not None:
+            frames, wall, values = batch
+            lat = values[:, 0]
+            jitter = lat - np.median(lat)  # obs->cmd latency about this batch's median [us]
+            try:
+                self.rerun.columns(frames, wall, (*RERUN_COLUMNS, "jitter_us"), np.column_stack([values, jitter]))
+            except Exception:  # noqa: BLE001 - the viewer going away must not stop the loop
+                log.exception("rerun: %d frames not sent", len(frames))
+
+    def _rerun_flush(self) -> None:
+        if self._rr.n:
+            self._rr_q.put(self._rr.take())
 
     def _episode_closed(self, rec) -> None:
         self._replay_q.put(rec)
@@ -294,6 +318,9 @@ class ActorService:
             replay_pub = bus.publisher(k.replay, kind="reliable")
             sender = threading.Thread(target=self._replay_sender, args=(replay_pub,), name="actor-replay", daemon=True)
             sender.start()
+            rr_sender = threading.Thread(target=self._rerun_sender, name="actor-rerun", daemon=True)
+            if self.rerun.enabled:
+                rr_sender.start()
             if self.controller != "integrator":
                 bus.subscribe_callback(k.policy, self._on_weights)
                 for payload in bus.get(k.policy_latest, timeout_s=2.0):  # a late learner is not an error
@@ -319,6 +346,10 @@ class ActorService:
             finally:
                 self.state = "stopping"
                 self._replay_q.put(None)
+                if self.rerun.enabled:
+                    self._rerun_flush()
+                    self._rr_q.put(None)
+                    rr_sender.join(timeout=30)
                 sender.join(timeout=60)
                 if sender.is_alive():
                     log.error("replay sender still busy after 60 s: %d chunks not shipped", self._replay_q.qsize())
@@ -354,6 +385,7 @@ class ActorService:
         last_frame = -1
         last_version = runner.policy_version
         seq = 0
+        rr_on, rr_buf, wall = self.rerun.enabled, self._rr, time.time_ns
         gc.collect()
         gc.freeze()  # everything built so far is permanent: later collections skip it
         while not self.stop.is_set():
@@ -413,6 +445,8 @@ class ActorService:
                 self.late_frames += 1
             seq += 1
             self.frames_done += 1
+            if rr_on:  # a few array stores; rerun itself is called from its own thread
+                rr_buf.add(frame, wall(), (t3 - t0) / 1e3, (t2 - t1) / 1e3, version, controller == "po4ao", runner.phase == "warmup")
             if runner.policy_version != last_version:  # a new policy took over at this boundary
                 last_version = runner.policy_version
                 self.policy_swaps += 1
@@ -420,6 +454,8 @@ class ActorService:
             rec = runner.take_finished()
             if rec is not None:
                 self._episode_closed(rec)
+            if rr_on and (rec is not None or rr_buf.full):
+                self._rerun_flush()
             if self._pending:
                 self._apply_pending()
         gc.unfreeze()
@@ -455,6 +491,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cli.add_config_args(p)
     cli.add_bus_args(p)
+    add_rerun_args(p)
     g = p.add_argument_group("run")
     g.add_argument("--controller", choices=CONTROLLERS, default="po4ao",
                    help="po4ao: warm-up, then the learned policy (default); integrator: the plain leaky "
@@ -485,13 +522,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"po4ao-actor: {exc}", file=sys.stderr)
         return 2
 
+    try:
+        rerun_target = target_from_args(args, args.loop)
+    except ValueError as exc:
+        print(f"po4ao-actor: {exc}", file=sys.stderr)
+        return 2
+
     bus_cfg = cli.bus_config_from_args(args)
     with cli.stop_on_signals() as stop:
         from po4ao.common.bus import Bus
 
-        with Bus(bus_cfg, role="actor") as bus:
+        with Bus(bus_cfg, role="actor") as bus, Recorder("actor", rerun_target) as recorder:
             service = ActorService(cfg, bus, Keys(bus_cfg.loop), controller=args.controller, frames=args.frames,
-                                   wait_plant_s=args.wait_plant, wait_learner_s=args.wait_learner, stop=stop, placement=placement)
+                                   wait_plant_s=args.wait_plant, wait_learner_s=args.wait_learner, stop=stop, placement=placement,
+                                   recorder=recorder)
             summary = service.run()
     if summary is None:
         return 0 if stop.is_set() else 1  # stopped while waiting for the plant: a clean exit

@@ -14,6 +14,7 @@ SERVICES = {
 COMMANDS = {
     "run": ("po4ao.compose.run", "the paper's comparison in one command: integrator vs PO4AO on identical turbulence, then the report"),
     "up": ("po4ao.compose.up", "start plant, actor and learner for live use; Ctrl-C stops them"),
+    "analyze": ("po4ao.analysis.analyze", "the paper's telemetry analyses of a run folder (figures + JSON)"),
 }
 
 

@@ -8,7 +8,7 @@ import threading
 import time
 import uuid
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from po4ao.common.bus import Bus, endpoint, free_port
 from po4ao.common.config import BusConfig
@@ -51,26 +51,29 @@ def service_argv(service: str, config_path: Path, loop: str, listen: str | None,
 
 def start_services(children: Children, *, controller: str, config_path: Path, loop: str, endpoint: str,
                    connect: list[str], logs: Path, label: str, cores: dict[str, int | None], wait_s: float,
-                   sets: list[str] = (), plant: list[str] = (), actor: list[str] = (), learner: list[str] = ()) -> tuple[str, ...]:
+                   sets: list[str] = (), plant: list[str] = (), actor: list[str] = (), learner: list[str] = (),
+                   rerun: Callable[[str], list[str]] = lambda service: []) -> tuple[str, ...]:
     """Start the plant (listening on `endpoint`), the learner (controller 'po4ao' only) and the actor
-    (connecting to it and to `connect`), each with its extra arguments; returns the services started.
+    (connecting to it and to `connect`), each with its extra arguments and `rerun(service)`'s; returns
+    the services started.
     The actor waits for the plant's calibration and, with PO4AO, for the learner; the lockstep plant
     waits for the actor before frame 0."""
     everyone = [endpoint, *connect]
     children.start("plant", service_argv("plant", config_path, loop, endpoint, connect, sets=sets,
-                                         extra=["--wait-actor", str(wait_s), "--no-progress", *plant]),
+                                         extra=["--wait-actor", str(wait_s), "--no-progress", *rerun("plant"), *plant]),
                    logs / f"plant-{label}.log", cpu=cores["plant"])
     started: tuple[str, ...] = ("plant", "actor")
     if controller == "po4ao":
         started += ("learner",)
         pin = ["--cpu", str(cores["learner"])] if cores["learner"] is not None else []
         children.start("learner", service_argv("learner", config_path, loop, None, everyone, sets=sets,
-                                               extra=["--wait-plant", str(wait_s), *pin, *learner]),
+                                               extra=["--wait-plant", str(wait_s), *pin, *rerun("learner"), *learner]),
                        logs / f"learner-{label}.log")
     pin = ["--cpu", str(cores["actor"])] if cores["actor"] is not None else []
     wait_learner = ["--wait-learner", str(wait_s)] if controller == "po4ao" else []
     children.start("actor", service_argv("actor", config_path, loop, None, everyone, sets=sets,
-                                         extra=["--controller", controller, "--wait-plant", str(wait_s), *wait_learner, *pin, *actor]),
+                                         extra=["--controller", controller, "--wait-plant", str(wait_s), *wait_learner, *pin,
+                                                *rerun("actor"), *actor]),
                    logs / f"actor-{label}.log")
     return started
 

@@ -13,6 +13,7 @@ The run folder:
     services/*.json        each service's own summary (counters, latencies, the learning history)
     logs/*.log             each service's log
     summary.json, report.md, figures/*.png   the comparison (po4ao.analysis.report)
+    recording.rrd          every service's rerun recording, merged (--rerun save, the default)
 
 Any child dying makes the run stop everything and exit 1, naming the child and quoting its log;
 Ctrl-C (or SIGTERM) stops everything cleanly and exits 130.
@@ -33,6 +34,7 @@ from typing import Any
 
 from po4ao.common import cli
 from po4ao.common import config as config_mod
+from po4ao.common.rerun_log import Fleet, RerunTarget, parse_target
 
 from .children import ChildFailed, Children, describe_exit
 from .launch import Watch, core_plan, new_loop_name, plant_endpoint, start_services
@@ -103,7 +105,8 @@ def phases(opts: RunOptions) -> list[Phase]:
 class Experiment:
     """Runs the phases one after the other, then the analysis."""
 
-    def __init__(self, cfg: config_mod.Config, opts: RunOptions, out: Path, progress: bool = True, argv: list[str] | None = None):
+    def __init__(self, cfg: config_mod.Config, opts: RunOptions, out: Path, progress: bool = True, argv: list[str] | None = None,
+                 rerun: RerunTarget | None = None):
         self.cfg = cfg
         self.opts = opts
         self.out = out
@@ -112,6 +115,9 @@ class Experiment:
         self.frames, self.eval_from = plan_frames(cfg, opts)
         self.cores = core_plan()
         self.stop = threading.Event()
+        self.rerun = rerun or RerunTarget()
+        self.rerun.recording_id = self.rerun.recording_id or self.loop
+        self.fleet: Fleet | None = None
         self.record: dict[str, Any] = {
             "scenario": cfg.name, "loop": self.loop, "frames": self.frames, "eval_from": self.eval_from,
             "eval_frames": self.frames - self.eval_from, "episode_frames": cfg.po4ao.episode_frames,
@@ -146,7 +152,8 @@ class Experiment:
                        "--telemetry", str(self.telemetry_path(ph.label)), "--summary-json", str(svc / f"plant-{ph.label}.json")],
                 actor=["--summary-json", str(svc / f"actor-{ph.label}.json")],
                 learner=["--device", self.opts.learner_device, "--summary-json", str(svc / f"learner-{ph.label}.json"),
-                         "--checkpoint", str(svc / f"learner-{ph.label}.ckpt")])
+                         "--checkpoint", str(svc / f"learner-{ph.label}.ckpt")],
+                rerun=lambda service: self.fleet.argv(service, ph.label))
             plant = children.running[0]
             rec["children"] = {c.name: {"pid": c.pid, "argv": c.argv} for c in children.running}
             self._write_record()
@@ -204,11 +211,19 @@ class Experiment:
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "config.toml").write_text(config_mod.to_toml(self.cfg))
         self._write_record()
-        for ph in phases(self.opts):
-            self.run_phase(ph)
-            if self.stop.is_set():
-                return None
-        return self.analyse()
+        self.fleet = Fleet(self.rerun, [ph.label for ph in phases(self.opts)])
+        try:
+            for ph in phases(self.opts):
+                self.run_phase(ph)
+                if self.stop.is_set():
+                    return None
+            recording = self.fleet.finish()
+            if recording is not None:
+                self.record["recording"] = str(recording)
+                self._write_record()
+            return self.analyse()
+        finally:
+            self.fleet.close()
 
     def analyse(self) -> dict[str, Any]:
         from po4ao.analysis.report import write_report
@@ -220,6 +235,8 @@ class Experiment:
             history = json.loads(learner_json.read_text()).get("history")
         meta = {k: self.record[k] for k in ("scenario", "loop", "frames", "eval_from", "eval_frames", "episode_frames", "warmup_episodes")}
         meta["command"] = " ".join(self.record["command"] or [])
+        if "recording" in self.record:
+            meta["recording"] = self.record["recording"]
         summary = write_report(self.out, telemetry, learner_history=history, meta=meta)
         summary["run"] = meta
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
@@ -275,6 +292,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gain-scan", nargs="*", type=float, default=None, metavar="GAIN",
                    help=config_mod.field_docs(RunOptions)["gain_scan"])
     p.add_argument("--out", type=Path, default=None, metavar="DIR", help="run folder (default: runs/<scenario>-<date>-<time>)")
+    p.add_argument("--rerun", nargs="+", default=None, metavar="MODE",
+                   help="the services' rerun recording: save [PATH.rrd] (default: recording.rrd in the run folder), "
+                        "off, spawn (a viewer), serve (gRPC from this process), connect URL")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     cli.add_log_args(p)
     return p
@@ -301,7 +321,15 @@ def main(argv: list[str] | None = None) -> int:
             print(f"po4ao run: --loop: {exc}", file=sys.stderr)
             return 2
     out = args.out or Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    exp = Experiment(cfg, opts, out, progress=not args.no_progress, argv=["po4ao", "run", *argv])
+    rerun_args = list(args.rerun or ["save"])
+    if rerun_args == ["save"]:
+        rerun_args.append(str(out / "recording.rrd"))
+    try:
+        rerun = parse_target(rerun_args, opts.loop or None)
+    except ValueError as exc:
+        print(f"po4ao run: {exc}", file=sys.stderr)
+        return 2
+    exp = Experiment(cfg, opts, out, progress=not args.no_progress, argv=["po4ao", "run", *argv], rerun=rerun)
     log.info("run folder %s: %s, %d frames per controller, evaluation from frame %d, loop %s",
              out, ", ".join(ph.label for ph in phases(opts)), exp.frames, exp.eval_from, exp.loop)
     with cli.stop_on_signals() as stop:

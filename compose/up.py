@@ -20,6 +20,7 @@ from pathlib import Path
 from po4ao.common import cli
 from po4ao.common import config as config_mod
 from po4ao.common.bus_types import DEFAULT_ENDPOINT
+from po4ao.common.rerun_log import Fleet, parse_target
 
 from .children import ChildFailed, Children
 from .launch import Watch, core_plan, start_services
@@ -61,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     cli.add_config_args(p)
     add_options(p, UpOptions)
     p.add_argument("--out", type=Path, default=None, metavar="DIR", help="logs, summaries (and telemetry) (default: runs/up-<date>-<time>)")
+    p.add_argument("--rerun", nargs="+", default=["off"], metavar="MODE",
+                   help="the services' rerun recording: off (default), spawn (a viewer), serve (gRPC from this process), "
+                        "connect URL, save PATH.rrd (merged at Ctrl-C)")
     cli.add_log_args(p)
     return p
 
@@ -77,6 +81,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     cfg.plant.mode = "realtime" if opts.realtime else "lockstep"
     cfg.plant.paced = not opts.realtime
+    try:
+        rerun = parse_target(args.rerun, opts.loop)
+    except ValueError as exc:
+        print(f"po4ao up: {exc}", file=sys.stderr)
+        return 2
     out = args.out or Path("runs") / f"up-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.toml").write_text(config_mod.to_toml(cfg))
@@ -84,6 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     plant_extra = ["--summary-json", str(out / "plant.json")]
     if opts.telemetry:
         plant_extra += ["--telemetry", str(out / "telemetry.h5")]
+    fleet = Fleet(rerun)
+    if fleet.url:
+        print(f"po4ao up: rerun recording {rerun.recording_id} at {fleet.url}", flush=True)
     with cli.stop_on_signals() as stop, Children() as children:
         try:
             with Watch(opts.loop, [opts.listen, *opts.connect]) as watch:
@@ -92,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
                     endpoint=opts.listen, connect=opts.connect, logs=out, label="up", cores=core_plan(),
                     wait_s=opts.start_timeout_s, plant=plant_extra, actor=["--summary-json", str(out / "actor.json")],
                     learner=["--device", opts.learner_device, "--summary-json", str(out / "learner.json"),
-                             "--checkpoint", str(out / "learner.ckpt")])
+                             "--checkpoint", str(out / "learner.ckpt")],
+                    rerun=lambda service: fleet.argv(service, ""))
                 if not watch.wait_alive(wanted, children, stop, opts.start_timeout_s):
                     print("po4ao up: interrupted while starting", file=sys.stderr)
                     return 130
@@ -114,6 +127,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"po4ao up: {exc}", file=sys.stderr)
             return 1
         codes = children.stop_all()
+    recording = fleet.finish()
+    fleet.close()
+    if recording is not None:
+        print(f"po4ao up: rerun recording saved to {recording}", file=sys.stderr)
     bad = {n: c for n, c in codes.items() if c != 0}
     print(f"po4ao up: stopped ({', '.join(f'{n} {c}' for n, c in codes.items())})", file=sys.stderr)
     return 1 if bad else 0

@@ -41,6 +41,7 @@ from po4ao.common import config as config_mod
 from po4ao.common.affinity import AffinityError, pin_to_cpu, single_torch_thread
 from po4ao.common.keys import Keys
 from po4ao.common.messages import MessageError, PolicyWeights, ReplayChunk, decode, encode
+from po4ao.common.rerun_log import Recorder, add_rerun_args, target_from_args
 from po4ao.common.servicekit import Rejections, StatusPublisher, fetch_calibration
 
 from . import checkpoint as ckpt
@@ -110,7 +111,8 @@ class LearnerService:
     def __init__(self, cfg: config_mod.Config, bus: Any, keys: Keys, device: str = "cpu",
                  checkpoint_path: Path | None = None, checkpoint_every_s: float = 30.0,
                  max_versions: int | None = None, wait_plant_s: float = 60.0,
-                 stop: threading.Event | None = None, trainer_factory: Callable[..., Any] | None = None):
+                 stop: threading.Event | None = None, trainer_factory: Callable[..., Any] | None = None,
+                 recorder: Recorder | None = None):
         self.cfg = cfg
         self.bus = bus
         self.keys = keys
@@ -147,6 +149,10 @@ class LearnerService:
         self.history: collections.deque[dict[str, Any]] = collections.deque(maxlen=HISTORY_CYCLES)
         """One row per training cycle (the learning curve of the run's summary)."""
         self._t_start = time.monotonic()
+        self.newest_frame = -1
+        """Plant frame just after the newest replay frame received (the `frame` of the learner's rerun logs)."""
+        self._newest_at = time.monotonic()
+        self.rerun = recorder or Recorder("learner", None)
         self._last_checkpoint = time.monotonic()
 
     # -- receive thread -----------------------------------------------------------------------------
@@ -194,6 +200,8 @@ class LearnerService:
                 continue
             added += 1
             self.chunks_added += 1
+            self.newest_frame = max(self.newest_frame, int(c.first_frame) + int(c.obs.shape[0]))
+            self._newest_at = time.monotonic()
             if c.warmup:
                 self.warmup_chunks += 1
             else:
@@ -359,9 +367,11 @@ class LearnerService:
             self.cycles += 1
             self.last_stats = dict(stats)
             self.cycle_s_total += float(stats.get("cycle_s", 0.0))
-            self.history.append({"cycle": self.cycles, "version": int(t.version), "t_s": time.monotonic() - self._t_start,
-                                 "pretraining": bool(pretraining),
-                                 **{k: float(stats[k]) for k in ("dynamics_loss", "policy_loss", "cycle_s", "replay_frames") if k in stats}})
+            row = {"cycle": self.cycles, "version": int(t.version), "t_s": time.monotonic() - self._t_start,
+                   "pretraining": bool(pretraining), "data_age_s": time.monotonic() - self._newest_at,
+                   **{k: float(stats[k]) for k in ("dynamics_loss", "policy_loss", "cycle_s", "replay_frames") if k in stats}}
+            self.history.append(row)
+            self._to_rerun(row)
             if t.version == before:
                 continue  # still pre-training: nothing to publish yet
             self._publish_policy(policy_pub)
@@ -375,6 +385,16 @@ class LearnerService:
             if self.max_versions is not None and self.versions_published >= self.max_versions:
                 log.info("%d versions published (--max-versions): stopping", self.versions_published)
                 break
+
+    RERUN_COLUMNS = ("dynamics_loss", "policy_loss", "cycle_s", "replay_frames", "data_age_s", "version")
+    """Per-cycle values logged to rerun, at the frame just after the newest replay data."""
+
+    def _to_rerun(self, row: dict[str, Any]) -> None:
+        if not self.rerun.enabled:
+            return
+        names = [n for n in self.RERUN_COLUMNS if n in row]
+        self.rerun.columns(np.array([max(self.newest_frame, 0)]), np.array([time.time_ns()]), names,
+                           np.array([[float(row[n]) for n in names]]))
 
     def summary(self) -> dict[str, Any]:
         out: dict[str, Any] = {"scenario": self.cfg.name, "loop": self.keys.loop, "device": self.device,
@@ -400,6 +420,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cli.add_config_args(p)
     cli.add_bus_args(p)
+    add_rerun_args(p)
     g = p.add_argument_group("run")
     g.add_argument("--device", choices=DEVICES, default="auto", help="where to train: auto = cuda if available, else cpu (default auto)")
     g.add_argument("--cpu", type=int, default=None, metavar="N",
@@ -439,14 +460,20 @@ def main(argv: list[str] | None = None) -> int:
             single_torch_thread()
     log.info("training on %s", device)
 
+    try:
+        rerun_target = target_from_args(args, args.loop)
+    except ValueError as exc:
+        print(f"po4ao-learner: {exc}", file=sys.stderr)
+        return 2
+
     bus_cfg = cli.bus_config_from_args(args)
     with cli.stop_on_signals() as stop:
         from po4ao.common.bus import Bus
 
-        with Bus(bus_cfg, role="learner") as bus:
+        with Bus(bus_cfg, role="learner") as bus, Recorder("learner", rerun_target) as recorder:
             service = LearnerService(cfg, bus, Keys(bus_cfg.loop), device=device, checkpoint_path=args.checkpoint,
                                      checkpoint_every_s=args.checkpoint_every, max_versions=args.max_versions,
-                                     wait_plant_s=args.wait_plant, stop=stop)
+                                     wait_plant_s=args.wait_plant, stop=stop, recorder=recorder)
             summary = service.run()
     if summary is None:
         return 0 if stop.is_set() else 1  # stopped while waiting for the plant: a clean exit

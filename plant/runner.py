@@ -121,6 +121,12 @@ class PlantLoop:
                 tm["psf_frame"].append(f.frame)
 
     @property
+    def rows(self) -> dict[str, list[float]]:
+        """Per-frame figures recorded so far (residual_nm, open_loop_nm, oracle_nm, strehl, n_saturated,
+        safe_mode, policy_version), one entry per frame; read-only by convention."""
+        return self._rows
+
+    @property
     def n_recorded(self) -> int:
         return len(self._rows["residual_nm"])
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 import threading
 import time
 from collections import deque
@@ -29,6 +30,7 @@ from po4ao.common import cli
 from po4ao.common import config as config_mod
 from po4ao.common.keys import Keys
 from po4ao.common.messages import Calibration, Cmd, MessageError, Obs, Science, Status, decode, encode
+from po4ao.common.rerun_log import ColumnBuffer, Recorder, add_rerun_args, target_from_args
 from po4ao.common.servicekit import Rejections
 from po4ao.common.telemetry import TelemetryWriter
 
@@ -37,11 +39,21 @@ from .sim.system import AOSystem
 
 log = logging.getLogger("po4ao.plant")
 
+RERUN_COLUMNS = ("residual_nm", "strehl", "saturated_actuators", "safe_mode", "dropped_frames")
+"""Per-frame scalars the plant sends to rerun, as columns every RERUN_FLUSH frames."""
+RERUN_FLUSH = 500
+"""Frames per column send [frames]."""
+RERUN_IMAGE_EVERY = 50
+"""Decimation of the residual map, DM command and WFS images (10 Hz at 500 Hz) [frames]."""
+RERUN_PSF_EVERY = 1000
+"""Period of the long-exposure PSF image [frames]."""
+
 
 class PlantService:
     """The plant on the bus: publishes observations, applies validated commands, falls back to safe mode."""
 
-    def __init__(self, loop: PlantLoop, bus: Any, bus_cfg: config_mod.BusConfig, frames: int | None, wait_actor_s: float):
+    def __init__(self, loop: PlantLoop, bus: Any, bus_cfg: config_mod.BusConfig, frames: int | None, wait_actor_s: float,
+                 recorder: Recorder | None = None):
         self.loop = loop
         self.system = loop.system
         self.cfg = loop.system.cfg
@@ -61,6 +73,8 @@ class PlantService:
         self._actor_alive = threading.Event()
         self._seq = {"obs": 0, "status": 0, "science": 0}
         self._last_status = 0.0
+        self.rerun = recorder or Recorder("plant", None)
+        self._rr = ColumnBuffer(RERUN_COLUMNS, RERUN_FLUSH)
 
     # -- set-up ------------------------------------------------------------------------------------
     def _calibration_payload(self) -> bytes:
@@ -107,6 +121,7 @@ class PlantService:
             self.state = "running"
             self._run_realtime()
         self.state = "stopped"
+        self._flush_rerun()
         self._publish_status(force=True)
         return self.summary()
 
@@ -200,10 +215,13 @@ class PlantService:
                 self.latency_us.append((time.perf_counter_ns() - t_pub) / 1e3)
                 self.cmd_frames += 1
                 self._set_safe_mode(False)
-                self.loop.advance(np.asarray(cmd.command, dtype=float), policy_version=_policy_in_loop(cmd))
+                command = np.asarray(cmd.command, dtype=float)
+                self.loop.advance(command, policy_version=_policy_in_loop(cmd))
             else:
                 self._set_safe_mode(True, "no live actor" if not self._actor_alive.is_set() else f"no command within {wait:.3f} s")
-                self.loop.advance(self.loop.internal_command(), safe_mode=True)
+                command = self.loop.internal_command()
+                self.loop.advance(command, safe_mode=True)
+            self._to_rerun(command)
             self._publish_status()
 
     def _run_realtime(self) -> None:
@@ -239,7 +257,34 @@ class PlantService:
             _sleep_until(deadline)  # apply at the tick, not before: the frame rate is the wall clock's
             self.loop.advance(command, safe_mode=safe, policy_version=held_version)
             next_tick = deadline if time.perf_counter() - deadline < period else time.perf_counter()
+            self._to_rerun(command)
             self._publish_status()
+
+    # -- rerun (buffered columns and decimated images; nothing when off) ---------------------------
+    def _to_rerun(self, command: np.ndarray) -> None:
+        """After a step: the recorded frame's scalars into the column buffer; every RERUN_IMAGE_EVERY
+        frames the images of the new current frame; every RERUN_PSF_EVERY the long exposure."""
+        rec = self.rerun
+        if not rec.enabled:
+            return
+        f, s = self.loop.current, self.system
+        now = time.time_ns()
+        rows = self.loop.rows
+        self._rr.add(f.frame - 1, now, rows["residual_nm"][-1], rows["strehl"][-1], rows["n_saturated"][-1],
+                     rows["safe_mode"][-1], self.dropped_frames)
+        if self._rr.full:
+            rec.send(self._rr)
+        if f.frame % RERUN_IMAGE_EVERY == 0:
+            rec.image("residual_map", f.frame, now, s.last_residual * 1e9)
+            rec.image("dm_command", f.frame - 1, now, s.geometry.to_grid(command))
+            rec.image("wfs", f.frame, now, s.wfs.pupil_images(s.last_wfs))
+        if f.frame % RERUN_PSF_EVERY == 0 and s.science.n_exposures:
+            le = s.science.cut(s.science.long_exposure())
+            rec.image("psf_long", f.frame, now, np.log10(np.maximum(le / s.science.peak_dl, 1e-6)))
+
+    def _flush_rerun(self) -> None:
+        if self.rerun.enabled:
+            self.rerun.send(self._rr)
 
     # -- reporting -----------------------------------------------------------------------------------
     def counters(self) -> dict[str, float]:
@@ -305,6 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cli.add_config_args(p)
     cli.add_bus_args(p)
+    add_rerun_args(p)
     g = p.add_argument_group("run")
     g.add_argument("--standalone", action="store_true", help="closed loop on the internal integrator, no bus at all")
     g.add_argument("--frames", type=int, default=None, metavar="N", help="stop after N frames (default: standalone 10000, service: run until stopped)")
@@ -325,6 +371,11 @@ def main(argv: list[str] | None = None) -> int:
     if isinstance(parsed, int):
         return parsed
     args, cfg = parsed
+    try:
+        rerun_target = target_from_args(args, args.loop)
+    except ValueError as exc:
+        print(f"po4ao-plant: {exc}", file=sys.stderr)
+        return 2
     if args.realtime:
         cfg.plant.mode = "realtime"
     summary_path = args.summary_json or (args.out / "summary.json" if args.out else None)
@@ -343,8 +394,9 @@ def main(argv: list[str] | None = None) -> int:
                 summary = run_standalone(cfg, args.frames or 10_000, telemetry, progress=not args.no_progress, stop=stop,
                                          stats_from=args.stats_from)
             else:
-                summary = _service(cfg, cli.bus_config_from_args(args), args.frames, args.wait_actor, telemetry, stop,
-                                   args.stats_from)
+                bus_cfg = cli.bus_config_from_args(args)
+                with Recorder("plant", rerun_target) as recorder:
+                    summary = _service(cfg, bus_cfg, args.frames, args.wait_actor, telemetry, stop, args.stats_from, recorder)
     finally:
         if telemetry is not None:
             telemetry.close()
@@ -360,13 +412,13 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _service(cfg, bus_cfg, frames: int | None, wait_actor_s: float, telemetry, stop: threading.Event,
-             stats_from: int | None = None) -> dict[str, Any]:
+             stats_from: int | None = None, recorder: Recorder | None = None) -> dict[str, Any]:
     from po4ao.common.bus import Bus
 
     system = AOSystem(cfg)
     with Bus(bus_cfg, role="plant") as bus:
         service = PlantService(PlantLoop(system, frames=frames, telemetry=telemetry, stats_from=stats_from), bus, bus_cfg,
-                               frames, wait_actor_s)
+                               frames, wait_actor_s, recorder)
         service.stop = stop
         return service.run()
 

@@ -57,6 +57,15 @@ class _PyramidBase:
     def n_slopes(self) -> int:
         return 2 * self.n_valid
 
+    def pupil_images(self, quadrants: np.ndarray) -> np.ndarray:
+        """The detector as an AO engineer sees it: the four pupil images of (4, n_valid) quadrant
+        signals, tiled 2 x 2, zero outside the valid subapertures, (2 n_sub, 2 n_sub) [same unit]."""
+        n = self.n_sub
+        img = np.zeros((2 * n, 2 * n), dtype=np.asarray(quadrants).dtype)
+        for k, (r, c) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
+            img[r * n:(r + 1) * n, c * n:(c + 1) * n][self.valid] = quadrants[k]
+        return img
+
 
 class GeometricPyramid(_PyramidBase):
     """Fast geometric-optics modulated pyramid (see module docstring)."""

@@ -167,6 +167,8 @@ class AOSystem:
         use_noise = self.cfg.wfs.noise if noise is None else noise
         if use_noise:
             q = self.detector.read(q * self.photons, self._rng)
+        self.last_wfs = q
+        """The last WFS read, (4, n_valid subapertures) [e-] (noise off: fractions of the flux)."""
         return slopes(q)
 
     def reconstruct(self, s: np.ndarray) -> np.ndarray:

@@ -27,11 +27,13 @@ from po4ao.common.bus import Bus, endpoint, free_port
 from po4ao.common.config import BusConfig, from_toml
 from po4ao.common.keys import Keys
 from po4ao.common.messages import Obs, decode
+from po4ao.common.rerun_log import entity_rows
 from po4ao.compose.children import console_script
+from po4ao.plant.service import RERUN_COLUMNS, RERUN_IMAGE_EVERY, RERUN_PSF_EVERY
 
 SHORT = ["--scenario", "tiny", "--set", "po4ao.episode_frames=200", "--set", "po4ao.warmup_episodes=3",
-         "--set", "po4ao.pretrain_cycles=2", "--train-episodes", "4", "--eval-episodes", "3", "--no-progress"]
-FRAMES, EVAL_FROM = (3 + 4 + 3) * 200, (3 + 4) * 200
+         "--set", "po4ao.pretrain_cycles=2", "--train-episodes", "10", "--eval-episodes", "3", "--no-progress"]
+FRAMES, EVAL_FROM = (3 + 10 + 3) * 200, (3 + 10) * 200
 
 
 def po4ao(args: list[str], **kw) -> subprocess.Popen:
@@ -110,6 +112,25 @@ def test_po4ao_run_writes_the_run_folder_and_its_numbers_are_the_telemetry(tmp_p
     assert np.all(p["policy_version"][:600] == 0) and p["policy_version"].max() >= 1
     learner = json.loads((out / "services" / "learner-po4ao.json").read_text())
     assert learner["history"] and learner["seq_gaps"] == 0
+
+    # the rerun recording: all three services of every phase in one recording, every entity with
+    # one row per frame (per image period, per training cycle)
+    from rerun.chunk import RrdReader
+
+    recordings = RrdReader(str(out / "recording.rrd")).recordings()
+    assert [r.recording_id for r in recordings] == [run["loop"]]
+    rows = entity_rows(out / "recording.rrd")
+    for lb in labels:
+        for name in RERUN_COLUMNS:
+            assert rows[f"/{lb}/plant/{name}"] == FRAMES, (lb, name)
+        for name in ("residual_map", "dm_command", "wfs"):
+            assert rows[f"/{lb}/plant/{name}"] == FRAMES // RERUN_IMAGE_EVERY, (lb, name)
+        assert rows[f"/{lb}/plant/psf_long"] == FRAMES // RERUN_PSF_EVERY
+        for name in ("latency_us", "jitter_us", "step_us", "policy_version", "po4ao_in_loop", "warmup"):
+            assert rows[f"/{lb}/actor/{name}"] == FRAMES, (lb, name)
+    for name in ("dynamics_loss", "policy_loss", "cycle_s", "replay_frames", "data_age_s", "version"):
+        assert rows[f"/po4ao/learner/{name}"] == len(learner["history"]), name
+    assert not any("/learner/" in e for e in rows if not e.startswith("/po4ao/"))  # integrators train nothing
 
 
 def test_two_runs_on_one_network_never_see_each_others_messages(tmp_path):
