@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib import colormaps
 from matplotlib.colors import LogNorm
 from matplotlib.figure import Figure
 
@@ -206,4 +207,139 @@ def learning_curve_figure(candidate: Telemetry, path: Path, reference: Telemetry
         b.set_xlabel("learner time [s, wall clock since the learner started]")
         b.set_title("Learner losses per training cycle")
         b.grid(True, which="both", alpha=0.3)
+    return _save(fig, path)
+
+
+def psd_figure(psds: Mapping[str, tuple[np.ndarray, np.ndarray]], path: Path, title: str,
+               peaks: Mapping[str, float | None] | None = None) -> Path:
+    """Temporal PSDs {label: (f [Hz], psd [nm^2/Hz])} on one log-log plot (the DC bin is not drawn);
+    `peaks` {label: frequency [Hz]} marks each curve's peak."""
+    col = colours(list(psds))
+    fig = Figure(figsize=(8, 4.5), layout="constrained")
+    ax = fig.subplots()
+    for k, (f, p) in psds.items():
+        ax.plot(f[1:], _positive(p[1:]), color=col[k], lw=1.1, label=k)
+        fp = (peaks or {}).get(k)
+        if fp is not None and fp > 0:
+            ax.axvline(fp, color=col[k], ls=":", lw=0.8)
+    ax.set_xscale("log")
+    _log_y(ax, *(p[1:] for _, p in psds.values()))
+    ax.set_xlabel("frequency [Hz]")
+    ax.set_ylabel("PSD [nm$^2$/Hz]")
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def mse_figure(runs: Mapping[str, Telemetry], path: Path, max_points: int = 20_000) -> Path:
+    """Wavefront mean-squared error (residual_nm^2, the true residual over the pupil) at each frame of
+    the evaluation window, one line per controller (paper appendix), log y; the mean of each dashed."""
+    col = colours(list(runs))
+    fig = Figure(figsize=(9, 4.2), layout="constrained")
+    ax = fig.subplots()
+    curves = []
+    for k, t in runs.items():
+        y = t.eval(t.series["residual_nm"]).astype(float) ** 2
+        x = (np.arange(len(y)) + t.stats_from) / t.loop_hz
+        step = max(1, len(y) // max_points)
+        ax.plot(x[::step], _positive(y[::step]), color=col[k], lw=0.6, label=f"{k} (mean {np.mean(y):.3g} nm$^2$)")
+        if y.size:
+            ax.axhline(float(np.mean(y)), color=col[k], ls="--", lw=0.9)
+        curves.append(y)
+    _log_y(ax, *curves)
+    ax.set_xlabel("loop time [s]")
+    ax.set_ylabel("wavefront MSE [nm$^2$]")
+    ax.set_title("Residual wavefront mean-squared error per frame, evaluation window")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def control_matrix_figure(laws: Mapping[str, Any], path: Path) -> Path:
+    """The control-law estimates C^ (n x lags n, `control_law.ControlLaw`), one panel per controller,
+    symmetric colour scale per panel; dotted lines separate the lag blocks (lag 0 on the left)."""
+    fig = Figure(figsize=(min(4.0 + 3.0 * max(law.lags for law in laws.values()), 16), 3.3 * len(laws)),
+                 layout="constrained")
+    axes = fig.subplots(len(laws), 1, squeeze=False)[:, 0]
+    for ax, (k, law) in zip(axes, laws.items()):
+        C = law.C
+        vmax = float(np.nanmax(np.abs(C))) if C.size else 1.0
+        vmax = vmax if vmax > 0 else 1.0
+        im = ax.imshow(C, cmap="RdBu_r", vmin=-vmax, vmax=vmax, interpolation="nearest", aspect="equal")
+        for b in range(1, law.lags):
+            ax.axvline(b * law.n - 0.5, color="k", ls=":", lw=0.8)
+        ax.set_title(f"{k}: C^ ({law.n} fully illuminated actuators, {law.lags} lags, {law.rows.get('used', 0)} samples)",
+                     fontsize=10)
+        ax.set_ylabel("actuator i (command)")
+        ax.set_xlabel("column k n + j (lag k, measured actuator j)")
+        fig.colorbar(im, ax=ax, shrink=0.85)
+    return _save(fig, path)
+
+
+def lag_weights_figure(laws: Mapping[str, Any], path: Path) -> Path:
+    """Normalised lag weights W(k) / W(0) of each controller's estimate, log y."""
+    col = colours(list(laws))
+    fig = Figure(figsize=(7, 4.2), layout="constrained")
+    ax = fig.subplots()
+    ws = {k: law.lag_weights() for k, law in laws.items()}
+    for k, w in ws.items():
+        ax.plot(np.arange(len(w)), _positive(w), color=col[k], marker="o", ms=4, lw=1.1,
+                label=f"{k} ({laws[k].lags} lags)")
+    _log_y(ax, *ws.values())
+    ax.set_xlabel("lag k [frames]")
+    ax.set_ylabel("W(k) / W(0)")
+    ax.set_title(r"Lag weights $W(k) = \sum_{ij} \hat C(i, k n + j)^2$, normalised")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def eigenvalues_figure(laws: Mapping[str, Any], path: Path) -> Path:
+    """Eigenvalues of the lag-0 block of each estimate: complex plane (left), real parts sorted (right)."""
+    col = colours(list(laws))
+    fig = Figure(figsize=(10, 4.2), layout="constrained")
+    a, b = fig.subplots(1, 2)
+    for k, law in laws.items():
+        e = law.eigenvalues()
+        a.scatter(e.real, e.imag, s=10, color=col[k], alpha=0.7, label=k)
+        b.plot(np.arange(len(e)), np.sort(e.real), color=col[k], lw=1.2, marker=".", ms=3, label=k)
+    a.axhline(0, color="k", lw=0.5)
+    a.axvline(0, color="k", lw=0.5)
+    a.set_xlabel("real part")
+    a.set_ylabel("imaginary part")
+    a.set_title("Eigenvalues of the lag-0 block")
+    b.set_xlabel("eigenvalue rank (sorted by real part)")
+    b.set_ylabel("real part")
+    b.set_title("Real parts, sorted")
+    for ax in (a, b):
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def contributions_figure(laws: Mapping[str, Any], actuator: int, path: Path) -> Path:
+    """For `actuator` (index in the actuator vector), its row of C^ for lag 0 and lag 1 painted on
+    the DM grid, one row of panels per controller (grey: not fitted; the star marks the actuator)."""
+    nl = min(2, max(law.lags for law in laws.values()))
+    fig = Figure(figsize=(3.6 * nl + 0.8, 3.3 * len(laws)), layout="constrained")
+    axes = fig.subplots(len(laws), nl, squeeze=False)
+    for row, (k, law) in zip(axes, laws.items()):
+        maps = [law.contribution(actuator, lag) if lag < law.lags else None for lag in range(nl)]
+        vmax = max((float(np.nanmax(np.abs(m))) for m in maps if m is not None and np.any(np.isfinite(m))), default=1.0)
+        vmax = vmax if vmax > 0 else 1.0
+        r, c = np.nonzero(law.mask)
+        ar, ac = r[actuator], c[actuator]
+        for lag, (ax, m) in enumerate(zip(row, maps)):
+            if m is None:
+                ax.set_axis_off()
+                continue
+            cmap = colormaps["RdBu_r"].with_extremes(bad="0.8")
+            im = ax.imshow(np.ma.masked_invalid(m), cmap=cmap, vmin=-vmax, vmax=vmax, origin="lower", interpolation="nearest")
+            ax.plot(ac, ar, marker="*", color="k", ms=7, mfc="none")
+            ax.set_title(f"{k}: lag {lag} ({'t' if lag == 0 else f't-{lag}'})", fontsize=10)
+            ax.set_xticks([])
+            ax.set_yticks([])
+        fig.colorbar(im, ax=list(row), shrink=0.85)
+    fig.suptitle(f"Contributions of each actuator's measurement to the command of actuator {actuator}")
     return _save(fig, path)
