@@ -25,15 +25,22 @@ def new_loop_name(prefix: str = "run") -> str:
     return f"{prefix}-{uuid.uuid4().hex[:8]}"
 
 
-def core_plan() -> dict[str, int | None]:
-    """Cores for the services: the actor on the first core of this process's affinity and the learner
-    on the last, where there are two or more; the plant is left to the scheduler. (Pinning the plant
-    beside the actor starved the plant's Zenoh threads under the actor's SCHED_FIFO until the link's
-    lease expired: measured on this 2-core machine.)"""
+def core_plan() -> dict[str, Any]:
+    """Cores for the services, from this process's affinity:
+    - 3 or more: the actor, the plant and the learner each on a core of its own, the actor on
+      SCHED_FIFO where permitted;
+    - 2: the actor and the lockstep plant share the first (they alternate: one waits while the other
+      computes) and the learner has the second to itself. The actor then runs at normal priority:
+      beside the plant, SCHED_FIFO starved the plant's Zenoh threads until the link's lease expired,
+      and an unpinned plant drifted onto the learner's core and slowed training ~1.5x (both measured
+      on this 2-vCPU machine);
+    - 1: nothing pinned."""
     cpus = sorted(os.sched_getaffinity(0))
-    if len(cpus) < 2:
-        return {"plant": None, "actor": None, "learner": None}
-    return {"plant": None, "actor": cpus[0], "learner": cpus[-1]}
+    if len(cpus) >= 3:
+        return {"actor": cpus[0], "plant": cpus[1], "learner": cpus[2], "actor_realtime": True}
+    if len(cpus) == 2:
+        return {"actor": cpus[0], "plant": cpus[0], "learner": cpus[1], "actor_realtime": False}
+    return {"actor": None, "plant": None, "learner": None, "actor_realtime": False}
 
 
 def service_argv(service: str, config_path: Path, loop: str, listen: str | None, connect: list[str],
@@ -70,6 +77,8 @@ def start_services(children: Children, *, controller: str, config_path: Path, lo
                                                extra=["--wait-plant", str(wait_s), *pin, *rerun("learner"), *learner]),
                        logs / f"learner-{label}.log")
     pin = ["--cpu", str(cores["actor"])] if cores["actor"] is not None else []
+    if not cores.get("actor_realtime", True):
+        pin.append("--no-realtime")
     wait_learner = ["--wait-learner", str(wait_s)] if controller == "po4ao" else []
     children.start("actor", service_argv("actor", config_path, loop, None, everyone, sets=sets,
                                          extra=["--controller", controller, "--wait-plant", str(wait_s), *wait_learner, *pin,
