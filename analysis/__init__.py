@@ -1,4 +1,5 @@
-"""po4ao.analysis: telemetry metrics, controller comparison, figures and the experiment report."""
+"""po4ao.analysis: telemetry metrics, controller comparison, figures, the experiment report, the
+linear control-law estimate (`control_law`) and `po4ao analyze` (module `po4ao.analysis.analyze`)."""
 
 from .compare import check_same_turbulence, compare, jsonable
 from .report import write_report

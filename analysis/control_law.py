@@ -31,12 +31,15 @@ Solver. Columns of X are scaled to unit norm (so `rcond` is relative and the lag
 then either
 - "lstsq": `numpy.linalg.lstsq` (SVD; singular values below rcond * the largest are cut: the
   truncated pseudo-inverse), exact rank and condition number; or
-- "normal": the normal equations by Cholesky with a ridge lambda = rcond^2 * sigma_max^2: the
-  smooth version of the same cut (directions with sigma >> rcond sigma_max are unchanged, weaker
-  ones are damped), ~10x faster for the long-history fits (PAPYRUS, 18 lags: ~3200 columns);
-  rank is the effective rank sum sigma^2 / (sigma^2 + lambda), sigma_min an inverse-iteration
-  estimate.
-"auto" picks lstsq when l * (L n)^2 <= 2e8 (small fits), else normal.
+- "normal": the normal equations X^T X by Cholesky with a ridge
+  lambda = max(rcond^2, machine epsilon) * sigma_max^2: the smooth version of the same cut
+  (directions with sigma >> rcond sigma_max are unchanged, weaker ones are damped), several times
+  faster for the long-history fits (PAPYRUS, 18 lags: 3186 columns, 15000 samples: ~7 s on 2
+  cores, 18-36 s when they are shared); rank is the effective rank
+  sum sigma^2 / (sigma^2 + lambda), sigma_min an inverse-iteration estimate.
+"auto" is "normal": LAPACK's SVD under a multi-threaded OpenBLAS is erratic on a busy machine
+(1.5 s for a 1000 x 111 lstsq measured on 2 loaded cores, against ~0.01 s on one thread), the
+normal equations are mostly GEMM. Both give the same C^ to ~1e-5 relative on the test telemetry.
 """
 
 from __future__ import annotations
@@ -60,8 +63,6 @@ DEFAULT_SAMPLES = 15_000
 """Timesteps l of the paper's fit."""
 DEFAULT_RCOND = 1e-6
 """Relative cut on the singular values of the column-normalised design matrix [-]."""
-LSTSQ_FLOPS = 2e8
-"""solver="auto": SVD lstsq while l * columns^2 stays below this, else the normal equations."""
 CLAMP = 1.0 - 1e-6
 """|v| at or above this counts as clamped (commands clamp to +-1)."""
 
@@ -186,7 +187,7 @@ def solve(X: np.ndarray, Y: np.ndarray, rcond: float = DEFAULT_RCOND, solver: st
     """C^ = (X^+ Y)^T on column-normalised X (see the module doc for the two solvers)."""
     l, p = X.shape
     if solver == "auto":
-        solver = "lstsq" if l * p * p <= LSTSQ_FLOPS else "normal"
+        solver = "normal"
     if solver not in ("lstsq", "normal"):
         raise ValueError(f"unknown solver {solver!r} (auto, lstsq, normal)")
     if l == 0 or p == 0:
@@ -207,8 +208,11 @@ def solve(X: np.ndarray, Y: np.ndarray, rcond: float = DEFAULT_RCOND, solver: st
         G /= s[None, :]
         B /= s[:, None]
         lam_max = _power_max(G)
-        smax = math.sqrt(max(lam_max, 0.0))
-        lam = max(rcond * rcond * lam_max, np.finfo(float).tiny)
+        if not lam_max > 0:  # all-zero measurements: nothing to fit
+            return Fit(np.zeros((Y.shape[1], p)), solver, rcond, 0.0, 0.0, 0.0,
+                       1.0 if np.any(Y) else math.nan)
+        smax = math.sqrt(lam_max)
+        lam = max(rcond * rcond, np.finfo(float).eps) * lam_max
         G[np.diag_indices(p)] += lam
         cf = scipy.linalg.cho_factor(G, lower=True, overwrite_a=True, check_finite=False)
         Z = scipy.linalg.cho_solve(cf, B, check_finite=False)
@@ -400,3 +404,43 @@ def read_arrays(t: Any) -> dict[str, np.ndarray]:
     with h5py.File(t.path, "r") as f:
         p, c = f["plant"], f["calibration"]
         return {"obs": p["obs"][()], "command": p["command"][()], "mask": c["mask"][()].astype(bool)}
+
+
+def fit_all(runs: dict[str, Any], *, lags: int = DEFAULT_LAGS, weight_lags: int | None = None,
+            samples: int | None = DEFAULT_SAMPLES, interior_depth: int = 1, rcond: float = DEFAULT_RCOND,
+            solver: str = "auto") -> tuple[dict[str, ControlLaw], dict[str, ControlLaw], dict[str, str]]:
+    """Fit every run of {label: Telemetry}: the `lags` estimate and, when `weight_lags` differs, a
+    second (longer) one for the lag weights W(k).
+
+    Returns
+    -------
+    laws {label: ControlLaw with `lags`}, weight_laws {label: ControlLaw with `weight_lags` (the same
+    object when equal)}, skipped {label: why} (files without obs/command/mask, or a failed fit).
+    """
+    laws: dict[str, ControlLaw] = {}
+    wlaws: dict[str, ControlLaw] = {}
+    skipped: dict[str, str] = {}
+    wl = lags if weight_lags is None else weight_lags
+    for label, t in runs.items():
+        try:
+            a = read_arrays(t)
+            kw = dict(samples=samples, interior_depth=interior_depth, rcond=rcond, solver=solver, arrays=a)
+            laws[label] = from_telemetry(t, lags=lags, **kw)
+            wlaws[label] = laws[label] if wl == lags else from_telemetry(t, lags=wl, **kw)
+        except (KeyError, ValueError, np.linalg.LinAlgError) as exc:
+            log.warning("%s: no control-law estimate (%s)", label, exc)
+            skipped[label] = f"{type(exc).__name__}: {exc}"
+            laws.pop(label, None)
+    return laws, wlaws, skipped
+
+
+def summary(law: ControlLaw, weight_law: ControlLaw | None = None) -> dict[str, Any]:
+    """`law.stats()` plus, when a separate longer fit exists, its lag weights under "lag_weights_fit"."""
+    out = law.stats()
+    if weight_law is not None and weight_law is not law:
+        f = weight_law.fit
+        out["lag_weights_fit"] = {"lags": weight_law.lags, "lag_weights": weight_law.lag_weights().tolist(),
+                                  "samples": weight_law.rows.get("used", 0), "columns": int(weight_law.C.shape[1]),
+                                  "solver": f.solver, "rank": f.rank, "condition_number": f.condition_number,
+                                  "relative_residual": f.relative_residual}
+    return out

@@ -112,7 +112,7 @@ def modal_variance_figure(modal_variance: Mapping[str, Sequence[float]], path: P
         b.axhline(1.0, color="k", lw=0.8)
         b.set_ylabel(f"{candidate} / {reference}")
         b.grid(True, which="both", alpha=0.3)
-    axes[-1].set_xlabel("KL mode index (0 = tip, 1 = tilt)")
+    axes[-1].set_xlabel("KL mode index (0-1: tip-tilt pair)")
     return _save(fig, path)
 
 
@@ -259,14 +259,14 @@ def mse_figure(runs: Mapping[str, Telemetry], path: Path, max_points: int = 20_0
 def control_matrix_figure(laws: Mapping[str, Any], path: Path) -> Path:
     """The control-law estimates C^ (n x lags n, `control_law.ControlLaw`), one panel per controller,
     symmetric colour scale per panel; dotted lines separate the lag blocks (lag 0 on the left)."""
-    fig = Figure(figsize=(min(4.0 + 3.0 * max(law.lags for law in laws.values()), 16), 3.3 * len(laws)),
-                 layout="constrained")
+    lags = max(law.lags for law in laws.values())
+    fig = Figure(figsize=(min(2.5 + 2.6 * lags, 16), 3.3 * len(laws)), layout="constrained")
     axes = fig.subplots(len(laws), 1, squeeze=False)[:, 0]
     for ax, (k, law) in zip(axes, laws.items()):
         C = law.C
         vmax = float(np.nanmax(np.abs(C))) if C.size else 1.0
         vmax = vmax if vmax > 0 else 1.0
-        im = ax.imshow(C, cmap="RdBu_r", vmin=-vmax, vmax=vmax, interpolation="nearest", aspect="equal")
+        im = ax.imshow(C, cmap="RdBu_r", vmin=-vmax, vmax=vmax, interpolation="nearest", aspect="auto")
         for b in range(1, law.lags):
             ax.axvline(b * law.n - 0.5, color="k", ls=":", lw=0.8)
         ax.set_title(f"{k}: C^ ({law.n} fully illuminated actuators, {law.lags} lags, {law.rows.get('used', 0)} samples)",

@@ -7,13 +7,19 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from . import control_law as cl
 from . import figures
-from .compare import compare, is_integrator, load_all
+from .compare import compare, is_integrator, jsonable, load_all
 from .telemetry_metrics import Telemetry
 
 log = logging.getLogger("po4ao.analysis")
 
 FIGURES_DIR = "figures"
+REPORT_LAGS = 2
+"""Lags of the report's control-law estimate (the paper's [o_t; o_(t-1)]): C^ maps, eigenvalues, contributions."""
+REPORT_WEIGHT_LAGS = 10
+"""Lags of the report's second fit, for the lag weights W(k) (`po4ao analyze` goes to 18 by default;
+10 keeps the report of a PAPYRUS run to a few seconds per controller)."""
 
 
 def write_report(run_dir: str | Path, telemetry: Mapping[str, str | Path | Telemetry],
@@ -31,7 +37,10 @@ def write_report(run_dir: str | Path, telemetry: Mapping[str, str | Path | Telem
 
     Returns
     -------
-    The `compare` summary (JSON-serialisable) plus "figures": {name: path relative to run_dir}.
+    The `compare` summary (JSON-serialisable) plus "figures": {name: path relative to run_dir} and
+    "control_law": {label: `control_law.summary` of the 2-lag estimate C^ = H^s H^+ on the fully
+    illuminated actuators, with the 10-lag weights under "lag_weights_fit"} (labels without obs /
+    command telemetry are left out; see `po4ao.analysis.control_law`).
     Raises ValueError if the runs did not see the same turbulence.
     """
     run_dir = Path(run_dir)
@@ -41,6 +50,16 @@ def write_report(run_dir: str | Path, telemetry: Mapping[str, str | Path | Telem
     fig_dir = run_dir / FIGURES_DIR
     per = summary["controllers"]
     first = next(iter(runs.values()))
+    try:
+        laws, wlaws, skipped = cl.fit_all(runs, lags=REPORT_LAGS, weight_lags=REPORT_WEIGHT_LAGS)
+    except Exception:  # the analysis must not cost the summary of a long run
+        log.exception("control-law estimate failed")
+        laws, wlaws, skipped = {}, {}, {}
+    summary["control_law"] = jsonable({k: cl.summary(laws[k], wlaws.get(k)) for k in laws})
+    if skipped:
+        summary["control_law_skipped"] = skipped
+    law0 = next(iter(laws.values()), None)
+    actuator = cl.central_actuator(law0.mask, law0.actuators) if law0 is not None and law0.n else None
     jobs: list[tuple[str, str, Callable[[Path], Path]]] = [
         ("psf.png", "Long-exposure PSFs at the science wavelength over the evaluation window (log scale, one colour "
          "scale), with the diffraction-limited PSF; titles give the Strehl ratio.",
@@ -56,6 +75,25 @@ def write_report(run_dir: str | Path, telemetry: Mapping[str, str | Path | Telem
          "is shaded, the oracle (zero-delay noise-free fit) dashed.",
          lambda p: figures.residual_time_figure(runs, p)),
     ]
+    jobs.append(("mse.png", "Wavefront mean-squared error (residual over the pupil, squared) at each frame of the "
+                 "evaluation window; dashed: the mean of each controller (paper appendix).",
+                 lambda p: figures.mse_figure(runs, p)))
+    if laws:
+        n_fi = law0.n if law0 is not None else 0
+        jobs += [
+            ("control_matrix.png", f"Linear control-law estimates C^ = H^s H^+ ({REPORT_LAGS} lags: columns of o_t, "
+             f"then of o_(t-1)) on the {n_fi} fully illuminated actuators (8 grid neighbours valid), from the last "
+             f"{cl.DEFAULT_SAMPLES} usable frames of the evaluation window (paper section 5).",
+             lambda p: figures.control_matrix_figure(laws, p)),
+            ("lag_weights.png", f"Lag weights W(k) = sum of C^(i, k n + j)^2 over i, j, normalised by W(0), from a "
+             f"{REPORT_WEIGHT_LAGS}-lag estimate.", lambda p: figures.lag_weights_figure(wlaws, p)),
+            ("eigenvalues.png", "Eigenvalues of the lag-0 block of C^ (an integrator: -gain on every mode).",
+             lambda p: figures.eigenvalues_figure(laws, p)),
+        ]
+        if actuator is not None:
+            jobs.append(("contributions.png", f"Row of C^ of actuator {actuator} (nearest the centre) for lags 0 and 1, "
+                         "on the DM grid: the weight of each actuator's measurement in its command.",
+                         lambda p: figures.contributions_figure(laws, actuator, p)))
     if candidate in runs:
         jobs.append(("learning_curve.png", f"{candidate} residual per episode vs loop time, by phase (integrator "
                      "warm-up, policy, or guard fallback), with the reference integrator's"
@@ -130,6 +168,19 @@ def _markdown(s: dict[str, Any], first: Telemetry, meta: Mapping[str, Any], capt
         lines += ["", "| method | latency p50 [us] | latency p99 [us] | dropped frames |", "| --- | ---: | ---: | ---: |"]
         lines += [f"| {k} | {_fmt(m.get('latency_us_p50'), '.0f')} | {_fmt(m.get('latency_us_p99'), '.0f')} | "
                   f"{m.get('dropped_frames', '-')} |" for k, m in lat]
+    law = s.get("control_law") or {}
+    if law:
+        c0 = next(iter(law.values()))
+        lines += ["", "## Linear control law", "",
+                  f"C^ = H^s H^+ with a_t = v_t - leak v_(t-1) and [o_t; o_(t-1)], on the {c0['n_fully_illuminated']} "
+                  f"fully illuminated actuators of {c0['n_actuators']} (paper section 5; `po4ao analyze` for more lags).", "",
+                  "| method | samples | lag-0 diagonal mean | lag-0 diagonal std | lag-0 off-diagonal rms | lag-1 rms | "
+                  "W(1) | condition |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+        for k, c in law.items():
+            w = c.get("lag_weights_fit", c)["lag_weights"]
+            lines.append(f"| {k} | {c['samples']} | {_fmt(c['lag0_diag_mean'], '.4f')} | {_fmt(c['lag0_diag_std'], '.2e')} | "
+                         f"{_fmt(c['lag0_offdiag_rms'], '.2e')} | {_fmt(c['lag_ge1_rms'], '.2e')} | "
+                         f"{_fmt(w[1] if len(w) > 1 else None, '.2e')} | {_fmt(c['condition_number'], '.3g')} |")
     lines += ["", "## Figures", ""]
     for name, rel in s["figures"].items():
         lines += [f"![{name}]({rel})", "", f"*{captions[name]}*", ""]

@@ -210,7 +210,8 @@ def test_write_report_writes_valid_pngs_referenced_by_report_md(tmp_path):
     s = write_report(run, files, learner_history=_history(), meta=meta)
     md = (run / "report.md").read_text()
     pngs = sorted(p.name for p in (run / "figures").glob("*.png"))
-    assert pngs == sorted(["psf.png", "modal_variance.png", "tilt_psd.png", "residual_time.png", "learning_curve.png"])
+    assert pngs == sorted(["psf.png", "modal_variance.png", "tilt_psd.png", "residual_time.png", "learning_curve.png",
+                           "mse.png", "control_matrix.png", "lag_weights.png", "eigenvalues.png", "contributions.png"])
     referenced = set(re.findall(r"\]\((figures/[^)]+\.png)\)", md))
     assert referenced == {f"figures/{n}" for n in pngs} == set(s["figures"].values())
     for n in pngs:
