@@ -3,6 +3,11 @@
 The runner forms v_t = clip(leak v_(t-1) + a_t) and records the action actually applied. The
 integrator is the plant's law (po4ao.common.integrator); PO4AO keeps history ring buffers on the DM
 grid and runs the policy with one torch thread, in inference mode, on preallocated tensors.
+
+PO4AOController has two paths computing the same function: the fast one (default,
+`po4ao.actor.fastpolicy`: im2col'd history rings, the first layer's history part computed between
+frames by `prepare_next()`, GEMMs on preallocated buffers) and the reference one (`fast=False`: the
+whole state shifted every frame and `Policy.forward` on it), kept for tests and as a fallback.
 """
 
 from __future__ import annotations
@@ -13,6 +18,8 @@ import numpy as np
 import torch
 
 from po4ao.common.networks import Policy, load_policy, same_architecture
+
+from .fastpolicy import FastPolicy, PackedPolicy
 
 
 class IntegratorController:
@@ -36,17 +43,22 @@ class PO4AOController:
 
     name = "po4ao"
 
-    def __init__(self, arch: dict[str, Any]):
+    def __init__(self, arch: dict[str, Any], fast: bool = True, winograd: bool = False):
         self.arch = dict(arch)
         self.k = arch["history"]
         n = arch["n_across"]
         self.index = torch.as_tensor(arch["mask_index"], dtype=torch.long)
+        self.policy: Policy | None = None
+        self.version = 0
+        self.fast = bool(fast)
+        self.winograd = bool(winograd)
+        # fast path: im2col'd history rings + split inference (po4ao.actor.fastpolicy)
+        self._fast: FastPolicy | None = FastPolicy(arch, winograd=winograd) if self.fast else None
+        # reference path: the state as one (1, 2k, n, n) tensor, shifted every frame
         self._state = torch.zeros(1, 2 * self.k, n, n)  # raw units; scaled at inference
         self._flat = self._state.view(1, 2 * self.k, n * n)
         self._scaled = torch.zeros_like(self._state)
         self._obs = torch.zeros(arch["n_act"])
-        self.policy: Policy | None = None
-        self.version = 0
 
     def prepare(self, arch: dict[str, Any], tensors: dict[str, np.ndarray]) -> Policy | None:
         """Build a policy from weights (milliseconds: off the per-frame path); None if of another architecture."""
@@ -54,6 +66,8 @@ class PO4AOController:
             return None
         policy = load_policy(arch, tensors)
         policy.eval()
+        if self.fast:
+            policy.fast_pack = PackedPolicy(policy)  # the fast path's layout, built here too
         return policy
 
     def install(self, policy: Policy, version: int) -> bool:
@@ -64,6 +78,8 @@ class PO4AOController:
         self._inv_obs = 1.0 / float(policy.obs_scale)
         self._inv_act = 1.0 / float(policy.act_scale)
         self._act_scale = float(policy.act_scale)
+        if self._fast is not None:
+            self._fast.set_policy(getattr(policy, "fast_pack", None) or PackedPolicy(policy))
         self.version = version
         return True
 
@@ -72,8 +88,33 @@ class PO4AOController:
         policy = self.prepare(arch, tensors) if version > self.version else None
         return policy is not None and self.install(policy, version)
 
+    def set_fast(self, fast: bool) -> None:
+        """Switch between the fast path and the reference path, carrying the history over."""
+        fast = bool(fast)
+        if fast == self.fast:
+            return
+        if fast:
+            self._fast = FastPolicy(self.arch, winograd=self.winograd)
+            self._fast.load_history(self._state)
+            if self.policy is not None:
+                self._fast.set_policy(getattr(self.policy, "fast_pack", None) or PackedPolicy(self.policy))
+        else:
+            assert self._fast is not None
+            self._state.copy_(self._fast.history_state())
+            self._fast = None
+        self.fast = fast
+
+    def reset_history(self) -> None:
+        """Zero history (as at start-up)."""
+        self._state.zero_()
+        if self._fast is not None:
+            self._fast.reset()
+
     def push_obs(self, obs: np.ndarray) -> None:
         """o_t enters the history (channels 0..k-1 shift by one)."""
+        if self._fast is not None:
+            self._fast.push_obs(obs)
+            return
         k = self.k
         self._state[0, 1:k] = self._state[0, 0 : k - 1].clone()
         self._obs.copy_(torch.from_numpy(np.asarray(obs, dtype=np.float32)))
@@ -81,16 +122,39 @@ class PO4AOController:
 
     def push_action(self, action: np.ndarray) -> None:
         """a_t (as applied) enters the history (channels k..2k-1 shift by one)."""
+        if self._fast is not None:
+            self._fast.push_action(action)
+            return
         k = self.k
         self._state[0, k + 1 : 2 * k] = self._state[0, k : 2 * k - 1].clone()
         self._flat[0, k].index_copy_(0, self.index, torch.from_numpy(np.asarray(action, dtype=np.float32)))
 
+    def prepare_next(self) -> bool:
+        """Between frames (after push_action): precompute the next frame's history part of the
+        policy's first layer. Optional: step() does it itself when it was not called. True if done."""
+        if self._fast is None or self.policy is None:
+            return False
+        with torch.inference_mode():
+            return self._fast.prepare_next()
+
+    def history_state(self) -> torch.Tensor:
+        """The raw-unit state (1, 2k, n, n): [o_t .. o_(t-k+1), a_(t-1) .. a_(t-k)]."""
+        return self._fast.history_state() if self._fast is not None else self._state.clone()
+
     def step(self, obs: np.ndarray) -> np.ndarray:
         """The policy's action for the current state (push_obs(o_t) first) [command units]."""
         assert self.policy is not None, "no policy loaded"
+        if self._fast is not None:
+            with torch.inference_mode():
+                return self._fast.act().astype(float)
+        return self.reference_step()
+
+    def reference_step(self) -> np.ndarray:
+        """The reference path: Policy.forward on the whole scaled state [command units]."""
         with torch.inference_mode():
             k = self.k
-            self._scaled[:, :k] = self._state[:, :k] * self._inv_obs
-            self._scaled[:, k:] = self._state[:, k:] * self._inv_act
+            state = self._state if self._fast is None else self._fast.history_state()
+            self._scaled[:, :k] = state[:, :k] * self._inv_obs
+            self._scaled[:, k:] = state[:, k:] * self._inv_act
             a = self.policy(self._scaled)[0]
         return a.numpy().astype(float) * self._act_scale

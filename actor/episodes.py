@@ -146,6 +146,16 @@ class EpisodeRunner:
         self._start_episode()
 
     # -- off the hot path ---------------------------------------------------------------------------
+    def prepare_next(self) -> bool:
+        """Between frames, once the command of this frame is out: precompute the policy's work that
+        does not depend on the next observation (the first layer's history part), so that the next
+        step() is left with the critical path only. Optional: step() gives the same commands whether
+        or not this was called (it then does the work itself). Nothing to do (False) while the
+        integrator answers (warm-up, no policy yet, guard)."""
+        if self._use_policy and not self._guarded:
+            return self.po4ao.prepare_next()
+        return False
+
     def take_finished(self) -> EpisodeRecord | None:
         rec, self._finished = self._finished, None
         return rec

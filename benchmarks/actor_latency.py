@@ -1,18 +1,25 @@
-"""PO4AO inference latency in the actor, on one pinned core, for history x filters on the 17x17 DM.
+"""PO4AO inference latency in the actor, naive vs optimised, on one pinned core, for history x filters on the 17x17 DM.
 
-    .venv/bin/python benchmarks/actor_latency.py [--frames 3000] [--history 32 64] [--filters 32 64] [--cpu N]
+    .venv/bin/python benchmarks/actor_latency.py [--frames 3000] [--history 32 64] [--filters 32 64] [--cpu N] [--winograd]
 
 Random-weight policies built with `po4ao.common.networks` (no Trainer): timing does not depend on
 the weights' values. The DM is PAPYRUS's (17x17 grid, 241 actuators, 209 controlled modes; the
-modal basis is a random orthonormal one of the same size, which costs the same). Three figures per
-configuration, each the distribution over `--frames` frames after 300 warm-up frames:
+modal basis is a random orthonormal one of the same size, which costs the same). Each figure is the
+distribution (p50 / p99 / max) over `--frames` frames after 300 warm-up frames; the naive and the
+optimised variants run interleaved, frame by frame, so that they share the machine's drifts:
 
-- `forward`: the policy's forward pass alone on a prepared state (torch, inference mode);
-- `controller`: what PO4AOController does per frame: push o_t into the history, scale the state,
-  run the policy, return a_t as numpy, push the applied action;
-- `runner`: EpisodeRunner.step(o_t) in the policy phase: the controller plus the leaky command
-  v_t = clip(leak v_(t-1) + a_t) and the episode recording: the actor's whole compute per frame
-  (what the service adds on top is decode + encode + publish, ~50-100 us, see its status).
+- `forward`: naive = `Policy.forward` on a prepared state (torch, inference mode); optimised =
+  `FastPolicy.act()` (po4ao.actor.fastpolicy) with the history part prepared between frames: the
+  critical path from a pushed o_t to a_t;
+- `prepare_next`: the optimised path's between-frames work (the first layer's history part), off
+  the critical path;
+- `runner`: EpisodeRunner.step(o_t) in the policy phase, o_t -> v_t: history push, policy, the
+  leaky command v_t = clip(leak v_(t-1) + a_t), the episode recording: the actor's whole compute
+  per frame (the service adds decode + encode + publish, ~50-100 us, see its status). Naive: the
+  controller's reference path (`set_fast(False)`); optimised: the fast path, with
+  `runner.prepare_next()` called after each step (untimed here: it is the `prepare_next` column).
+- `--winograd`: one more row per configuration with the optional NNPACK Winograd layer 2 (not the
+  same function to float32 rounding: ~1e-5 relative; off by default in the actor).
 
 Pins itself to one core, asks for SCHED_FIFO where permitted, one torch thread (the actor's own
 settings, `po4ao.actor.pinning.place_actor`). Prints a markdown table.
@@ -32,77 +39,95 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from po4ao.actor.controllers import PO4AOController  # noqa: E402
 from po4ao.actor.episodes import EpisodeRunner  # noqa: E402
+from po4ao.actor.fastpolicy import FastPolicy  # noqa: E402
 from po4ao.actor.pinning import available_cpus, place_actor  # noqa: E402
 from po4ao.common import config  # noqa: E402
 from po4ao.common.geometry import DMGeometry  # noqa: E402
 from po4ao.common.networks import Policy, make_arch, modal_filter, policy_tensors  # noqa: E402
 
 N_ACROSS, N_VALID, N_CONTROLLED = 17, 241, 209
+EPISODE = 100
+"""Episode length [frames]: the runner's timings include its episode boundaries (record copies)."""
 
 
 def percentiles(ns: np.ndarray) -> tuple[float, float, float]:
     us = ns / 1e3
-    return float(np.percentile(us, 50)), float(np.percentile(us, 99)), float(us.mean())
+    return float(np.percentile(us, 50)), float(np.percentile(us, 99)), float(us.max())
 
 
-def measure(history: int, filters: int, frames: int, rng: np.random.Generator) -> dict[str, tuple[float, float, float]]:
+def measure(history: int, filters: int, frames: int, rng: np.random.Generator,
+            winograd: bool = False) -> dict[str, tuple[float, float, float]]:
     mask = DMGeometry(N_ACROSS, N_VALID).mask
     q, _ = np.linalg.qr(rng.standard_normal((N_VALID, N_VALID - 1)))
     basis = q.astype(np.float32)
-    cfg = config.load("nominal", [f"po4ao.history={history}", f"po4ao.filters={filters}", "po4ao.warmup_episodes=0",
-                                  "po4ao.episode_frames=10", "po4ao.guard_factor=1e30"])
+    cfg = config.load("nominal", [f"po4ao.history={history}", f"po4ao.filters={filters}", "po4ao.warmup_episodes=1",
+                                  f"po4ao.episode_frames={EPISODE}", "po4ao.guard_factor=1e30"])
     hp = cfg.po4ao
     arch = make_arch(mask, hp.history, hp.filters, hp.action_clip)
     policy = Policy(arch, modal_filter(basis, N_CONTROLLED))
     policy.obs_scale.fill_(0.01)
     policy.act_scale.fill_(0.004)
+    policy.eval()
     tensors = policy_tensors(policy)
     obs = (0.01 * rng.standard_normal((frames + 300, N_VALID))).astype(np.float32)
     clock = time.perf_counter_ns
-    out = {}
+    names = ("forward", "act", "prepare_next", "runner_naive", "runner_fast")
+    t = {name: np.empty(frames, np.int64) for name in names}
 
-    # forward pass alone
+    # forward pass alone vs the fast critical path (o_t pushed, history part prepared)
     state = torch.randn(1, 2 * history, N_ACROSS, N_ACROSS)
-    policy.eval()
-    t = np.empty(frames, np.int64)
+    fast = FastPolicy(arch, policy, winograd=winograd)
     with torch.inference_mode():
         for i in range(300 + frames):
+            o = obs[i]
             t0 = clock()
             policy(state)
+            t1 = clock()
+            fast.push_obs(o)
+            t2 = clock()
+            a = fast.act()
+            t3 = clock()
+            fast.push_action(a)
+            t4 = clock()
+            fast.prepare_next()
+            t5 = clock()
             if i >= 300:
-                t[i - 300] = clock() - t0
-    out["forward"] = percentiles(t)
+                j = i - 300
+                t["forward"][j] = t1 - t0
+                t["act"][j] = t3 - t2
+                t["prepare_next"][j] = t5 - t4
 
-    # the controller's per-frame work
-    ctl = PO4AOController(arch)
-    assert ctl.load(arch, tensors, 1)
+    # the runner's whole step, policy phase: reference path vs fast path (+ prepare_next between frames)
+    runners = []
+    for fast_path in (False, True):
+        runner = EpisodeRunner(cfg, mask, basis, N_CONTROLLED)
+        runner.po4ao.set_fast(fast_path)
+        if fast_path and winograd:
+            runner.po4ao.winograd = True
+            runner.po4ao.set_fast(False)
+            runner.po4ao.set_fast(True)
+        assert runner.offer_weights(arch, tensors, 1)
+        for i in range(EPISODE):  # episode 0 (warm-up): integrator; the policy from episode 1
+            runner.step(obs[i])
+        assert runner.controller == "po4ao", runner.controller
+        runners.append(runner)
+    naive, opt = runners
     for i in range(300 + frames):
         o = obs[i]
         t0 = clock()
-        ctl.push_obs(o)
-        a = ctl.step(o)
-        ctl.push_action(a)
+        naive.step(o)
+        t1 = clock()
+        naive.take_finished()
+        t2 = clock()
+        opt.step(o)
+        t3 = clock()
+        opt.prepare_next()
+        opt.take_finished()
         if i >= 300:
-            t[i - 300] = clock() - t0
-    out["controller"] = percentiles(t)
-
-    # the runner's whole step, policy phase
-    runner = EpisodeRunner(cfg, mask, basis, N_CONTROLLED)
-    assert runner.offer_weights(arch, tensors, 1)
-    for i in range(10):  # episode 0 (no weights at its start): integrator; the policy from episode 1
-        runner.step(obs[i])
-    assert runner.controller == "po4ao", runner.controller
-    for i in range(300 + frames):
-        o = obs[i]
-        t0 = clock()
-        runner.step(o)
-        if i >= 300:
-            t[i - 300] = clock() - t0
-        runner.take_finished()
-    out["runner"] = percentiles(t)
-    return out
+            t["runner_naive"][i - 300] = t1 - t0
+            t["runner_fast"][i - 300] = t3 - t2
+    return {name: percentiles(v) for name, v in t.items()}
 
 
 def main() -> None:
@@ -111,6 +136,7 @@ def main() -> None:
     p.add_argument("--history", type=int, nargs="+", default=[32, 64])
     p.add_argument("--filters", type=int, nargs="+", default=[32, 64])
     p.add_argument("--cpu", type=int, default=None, help="core to pin to (default: the last available)")
+    p.add_argument("--winograd", action="store_true", help="also time the optional NNPACK Winograd layer 2")
     args = p.parse_args()
     cpu = args.cpu if args.cpu is not None else available_cpus()[-1]
     placed = place_actor(cpu)
@@ -120,13 +146,18 @@ def main() -> None:
           f"SCHED_FIFO {'on' if placed['realtime'] else 'off'}, {args.frames} frames per figure, "
           f"17x17 DM ({N_VALID} actuators, {N_CONTROLLED} modes)")
     print()
-    print("| history k | filters F | forward p50 / p99 [us] | controller p50 / p99 [us] | runner.step p50 / p99 / mean [us] |")
-    print("|---|---|---|---|---|")
+    print("| history k | filters F | layer 2 | forward naive p50 / p99 / max [us] | act (fast) p50 / p99 / max [us] "
+          "| prepare_next (between frames) p50 / p99 [us] | runner.step naive p50 / p99 / max [us] "
+          "| runner.step fast p50 / p99 / max [us] | runner speed-up (p50) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    fmt = lambda x: f"{x[0]:.0f} / {x[1]:.0f} / {x[2]:.0f}"  # noqa: E731
     for k in args.history:
         for f in args.filters:
-            r = measure(k, f, args.frames, rng)
-            fw, ct, ru = r["forward"], r["controller"], r["runner"]
-            print(f"| {k} | {f} | {fw[0]:.0f} / {fw[1]:.0f} | {ct[0]:.0f} / {ct[1]:.0f} | {ru[0]:.0f} / {ru[1]:.0f} / {ru[2]:.0f} |", flush=True)
+            for wino in ((False, True) if args.winograd else (False,)):
+                r = measure(k, f, args.frames, rng, winograd=wino)
+                print(f"| {k} | {f} | {'Winograd (option)' if wino else 'GEMM (exact)'} | {fmt(r['forward'])} | {fmt(r['act'])} "
+                      f"| {r['prepare_next'][0]:.0f} / {r['prepare_next'][1]:.0f} | {fmt(r['runner_naive'])} "
+                      f"| {fmt(r['runner_fast'])} | {r['runner_naive'][0] / r['runner_fast'][0]:.1f}x |", flush=True)
 
 
 if __name__ == "__main__":
