@@ -16,12 +16,15 @@ import numpy as np
 
 from po4ao.common import config as config_mod
 from po4ao.common.integrator import Integrator
-from po4ao.common.metrics import rms_over_time
 from po4ao.common.telemetry import TelemetryWriter
 
 from .sim.system import AOSystem, Frame
 
 log = logging.getLogger("po4ao.plant")
+
+
+ROW_KEYS = ("residual_nm", "open_loop_nm", "oracle_nm", "strehl", "n_saturated", "safe_mode", "policy_version")
+"""The figures recorded for every frame."""
 
 
 class PlantLoop:
@@ -44,7 +47,13 @@ class PlantLoop:
         self.integrator = Integrator(system.geometry.n_valid, cfg.control.gain, cfg.control.leak)
         """The internal (RTC) integrator: standalone controller and safe mode."""
         self.telemetry = telemetry
-        self._rows: dict[str, list[float]] = {k: [] for k in ("residual_nm", "open_loop_nm", "oracle_nm", "strehl", "n_saturated", "safe_mode", "policy_version")}
+        # Per-frame figures are kept as arrays only for a run of known length; the summary comes from
+        # running sums over the statistics window, so an endless service holds constant memory.
+        self._series = {k: np.zeros(frames) for k in ROW_KEYS} if frames is not None else None
+        self.last: dict[str, float] = {}
+        """The figures of the last recorded frame (ROW_KEYS)."""
+        self._sums = dict.fromkeys(("n", "residual_nm", "open_loop_nm", "oracle_nm", "strehl", "safe_mode"), 0.0)
+        self._n = 0
         self.safe_mode_frames = 0
         self.current: Frame | None = None
         self._t0 = time.perf_counter()
@@ -108,8 +117,18 @@ class PlantLoop:
         row = {"residual_nm": f.residual_nm, "open_loop_nm": f.open_loop_nm, "oracle_nm": f.oracle_nm,
                "strehl": f.strehl, "n_saturated": f.n_saturated, "safe_mode": safe_mode,
                "policy_version": 0 if safe_mode else policy_version}
-        for k, v in row.items():
-            self._rows[k].append(v)
+        self.last = row
+        if self._series is not None and self._n < len(self._series["residual_nm"]):
+            for k, v in row.items():
+                self._series[k][self._n] = v
+        if self._n >= self.stats_from:
+            sums = self._sums
+            sums["n"] += 1
+            for k in ("residual_nm", "open_loop_nm", "oracle_nm"):
+                sums[k] += row[k] * row[k]
+            sums["strehl"] += row["strehl"]
+            sums["safe_mode"] += safe_mode
+        self._n += 1
         self.safe_mode_frames += safe_mode
         if self.telemetry is not None:
             tm = self._tm
@@ -120,19 +139,23 @@ class PlantLoop:
                 tm["psf"].append(self.system.science.cut(f.psf))
                 tm["psf_frame"].append(f.frame)
 
-    @property
-    def rows(self) -> dict[str, list[float]]:
-        """Per-frame figures recorded so far (residual_nm, open_loop_nm, oracle_nm, strehl, n_saturated,
-        safe_mode, policy_version), one entry per frame; read-only by convention."""
-        return self._rows
+    def series(self, name: str) -> np.ndarray:
+        """One figure per recorded frame (ROW_KEYS; runs of known length only)."""
+        if self._series is None:
+            raise ValueError("per-frame series are kept only for runs of known length (frames=...)")
+        return self._series[name][: self._n]
 
     @property
     def n_recorded(self) -> int:
-        return len(self._rows["residual_nm"])
+        return self._n
 
     def summary(self) -> dict[str, Any]:
         """Figures of the run so far (closed-loop statistics from frame `stats_from` on)."""
-        r = {k: np.asarray(v, dtype=float)[self.stats_from:] for k, v in self._rows.items()}
+        sums, m = self._sums, self._sums["n"]
+
+        def rms(k: str) -> float:
+            return float(np.sqrt(sums[k] / m)) if m else float("nan")
+
         s = self.system
         wall = time.perf_counter() - self._t0
         n = self.n_recorded
@@ -143,15 +166,15 @@ class PlantLoop:
             "frames": n,
             "stats_from": self.stats_from,
             "frames_per_s": n / wall if wall > 0 else float("nan"),
-            "residual_nm_rms": rms_over_time(r["residual_nm"]),
-            "open_loop_nm_rms": rms_over_time(r["open_loop_nm"]),
-            "oracle_nm_rms": rms_over_time(r["oracle_nm"]),
+            "residual_nm_rms": rms("residual_nm"),
+            "open_loop_nm_rms": rms("open_loop_nm"),
+            "oracle_nm_rms": rms("oracle_nm"),
             "strehl_1450": s.science.strehl(le),
             "peak_intensity": s.science.peak_intensity(le),
-            "strehl_marechal_mean": float(np.mean(r["strehl"])) if r["strehl"].size else float("nan"),
+            "strehl_marechal_mean": sums["strehl"] / m if m else float("nan"),
             "saturation_fraction": s.dm.n_saturated / max(s.dm.n_applied, 1),
             "safe_mode_frames": int(self.safe_mode_frames),
-            "safe_mode_frames_in_stats": int(r["safe_mode"].sum()),
+            "safe_mode_frames_in_stats": int(sums["safe_mode"]),
             "photons_per_frame": s.photons,
             "science_wavelength_nm": s.cfg.science.wavelength_nm,
             "gain": s.cfg.control.gain,

@@ -269,9 +269,8 @@ class PlantService:
             return
         f, s = self.loop.current, self.system
         now = time.time_ns()
-        rows = self.loop.rows
-        self._rr.add(f.frame - 1, now, rows["residual_nm"][-1], rows["strehl"][-1], rows["n_saturated"][-1],
-                     rows["safe_mode"][-1], self.dropped_frames)
+        row = self.loop.last
+        self._rr.add(f.frame - 1, now, row["residual_nm"], row["strehl"], row["n_saturated"], row["safe_mode"], self.dropped_frames)
         if self._rr.full:
             rec.send(self._rr)
         if f.frame % RERUN_IMAGE_EVERY == 0:

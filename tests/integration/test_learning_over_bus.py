@@ -38,7 +38,7 @@ def _integrator_variance(gain: float) -> float:
     loop.reset()
     for _ in range(FRAMES):
         loop.advance(loop.internal_command())
-    res = np.asarray(loop._rows["residual_nm"])
+    res = loop.series("residual_nm")
     return float(np.mean(res[-EVAL:] ** 2))
 
 

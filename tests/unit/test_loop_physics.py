@@ -57,7 +57,7 @@ def _closed_loop(system: AOSystem, frames: int, seed: int = 11) -> tuple[dict, n
     loop.reset(seed)
     for _ in range(frames):
         loop.advance(loop.internal_command())
-    return loop.summary(), np.asarray(loop._rows["residual_nm"])
+    return loop.summary(), loop.series("residual_nm")
 
 
 def test_nominal_closed_loop_is_stable_and_far_below_open_loop():
