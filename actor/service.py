@@ -338,7 +338,9 @@ class ActorService:
                                 "until it subscribes)", self.wait_learner_s)
             obs_sub = bus.subscribe(k.obs, kind="latest", size=4)
             cmd_pub = bus.publisher(k.cmd, kind="latest")
-            bus.liveliness_token(k.alive("actor"))  # ready to answer: the plant may start frame 0
+            # ready to answer: the plant may start frame 0; the token names this session, the only
+            # publisher whose commands the plant applies
+            bus.liveliness_token(k.alive_token("actor", bus.zid))
             self.state = "running"
             status.publish()
             try:
@@ -386,6 +388,7 @@ class ActorService:
         last_version = runner.policy_version
         seq = 0
         rr_on, rr_buf, wall = self.rerun.enabled, self._rr, time.time_ns
+        prepare_next = getattr(runner, "prepare_next", None)  # the PO4AO runner's between-frames work
         gc.collect()
         gc.freeze()  # everything built so far is permanent: later collections skip it
         while not self.stop.is_set():
@@ -445,6 +448,10 @@ class ActorService:
                 self.late_frames += 1
             seq += 1
             self.frames_done += 1
+            # the policy's work that does not need the next observation (layer 1 on the history),
+            # unless that observation is already waiting: then step does it on the next frame
+            if prepare_next is not None and not len(obs_sub):
+                prepare_next()
             if rr_on:  # a few array stores; rerun itself is called from its own thread
                 rr_buf.add(frame, wall(), (t3 - t0) / 1e3, (t2 - t1) / 1e3, version, controller == "po4ao", runner.phase == "warmup")
             if runner.policy_version != last_version:  # a new policy took over at this boundary

@@ -80,5 +80,21 @@ class Keys:
         """Key of a service's liveliness token."""
         return f"{self.root}/alive/{check_service(service)}"
 
+    def alive_token(self, service: str, zid: str) -> str:
+        """Key of the liveliness token of one instance, naming its Zenoh session: the plant takes
+        commands only from a session that holds an actor token (`alive_any`)."""
+        if not zid or "/" in zid or any(c in zid for c in "*$?#"):
+            raise ValueError(f"not a Zenoh id: {zid!r}")
+        return f"{self.alive(service)}/{zid}"
+
+    def alive_any(self, service: str) -> str:
+        """Key expression matching a service's token with or without an instance id."""
+        return f"{self.alive(service)}/**"
+
+    def token_zid(self, service: str, key: str) -> str | None:
+        """The session id named by a token key of `service` (None for a token without one)."""
+        base = self.alive(service)
+        return key[len(base) + 1:] if key.startswith(base + "/") else None
+
     def __repr__(self) -> str:
         return f"Keys({self.loop!r})"

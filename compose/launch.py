@@ -97,7 +97,7 @@ class Watch:
         self.status: dict[str, Status] = {}
         self._lock = threading.Lock()
         for s in SERVICES:
-            self.bus.watch_liveliness(self.keys.alive(s), lambda key, up, s=s: self._on_alive(s, up))
+            self.bus.watch_liveliness(self.keys.alive_any(s), lambda key, up, s=s: self._on_alive(s, up))
             self.bus.subscribe_callback(self.keys.status(s), self._on_status)
 
     def _on_alive(self, service: str, up: bool) -> None:

@@ -8,8 +8,9 @@ Over the bus, every frame the plant publishes `Obs` on `plant/obs` and takes the
   frame (safe mode), which it leaves as soon as an actor's command for the current frame arrives;
 - realtime: it ticks on the wall clock at `loop.loop_hz`; a command that misses its tick is a dropped
   frame (the last command is held), and with no live actor the internal integrator takes over.
-Every Cmd is validated (schema, version, loop, shape, dtype, finite values, frame); a rejected one
-is counted by reason, logged, and never reaches the DM.
+Every Cmd is validated: its publisher must be the session that holds the loop's actor liveliness
+token (`alive/actor/<zid>`), then schema, version, loop, shape, dtype, finite values, frame; a
+rejected one is counted by reason ('publisher' for a foreign session), logged, and never reaches the DM.
 """
 
 from __future__ import annotations
@@ -71,6 +72,8 @@ class PlantService:
         self.safe_mode = False
         self.state = "starting"
         self._actor_alive = threading.Event()
+        self._actor_zids: set[str] = set()
+        """Zenoh sessions holding an actor token of this loop: the only publishers whose Cmd is applied."""
         self._seq = {"obs": 0, "status": 0, "science": 0}
         self._last_status = 0.0
         self.rerun = recorder or Recorder("plant", None)
@@ -93,11 +96,18 @@ class PlantService:
         )
 
     def _on_actor(self, key: str, alive: bool) -> None:
+        zid = self.keys.token_zid("actor", key)
         if alive:
+            if zid is None:
+                log.warning("an actor token without a session id (%s): its commands will be refused", key)
+                return
+            self._actor_zids.add(zid)
             self._actor_alive.set()
             log.info("actor is alive (%s)", key)
         else:
-            self._actor_alive.clear()
+            self._actor_zids.discard(zid)
+            if not self._actor_zids:
+                self._actor_alive.clear()
             log.warning("actor's liveliness token is gone (%s)", key)
 
     def run(self) -> dict[str, Any]:
@@ -108,7 +118,7 @@ class PlantService:
         self._science_pub = bus.publisher(k.science, kind="reliable")
         self._cmd_sub = bus.subscribe(k.cmd, kind="latest", size=64)
         bus.queryable(k.calibration, lambda _payload: calibration)
-        bus.watch_liveliness(k.alive("actor"), self._on_actor)
+        bus.watch_liveliness(k.alive_any("actor"), self._on_actor)
         bus.liveliness_token(k.alive("plant"))
         log.info("plant up: loop %r, %s mode, scenario %s, %d actuators, %d controlled modes",
                  k.loop, self.cfg.plant.mode, self.cfg.name, self.n_act, self.system.calibration.n_controlled)
@@ -169,6 +179,10 @@ class PlantService:
             if sample is None:
                 if self.stop.is_set():
                     return None
+                continue
+            if sample.source not in self._actor_zids:
+                # not the loop's actor (another process on the key, a test tool, a stale actor)
+                self.rejected.add("publisher", f"Cmd from session {sample.source} which holds no actor token of loop {self.keys.loop}")
                 continue
             try:
                 cmd = decode(sample.payload, Cmd, loop=self.keys.loop, n_act=self.n_act)

@@ -59,7 +59,7 @@ def test_plant_process_serves_obs_takes_cmds_and_rejects_bad_ones(services, clie
     n_act = int(calibration.mask.sum())
     assert n_act == 69 and calibration.n_controlled == 60 and calibration.delay_frames == 2
 
-    bus.liveliness_token(k.alive("actor"))  # the plant starts frame 0 once an actor is alive
+    bus.liveliness_token(k.alive_token("actor", bus.zid))  # the plant starts frame 0 once an actor is alive
     integ = Integrator(n_act, 0.4, 0.99)
     frames_seen, expected_rejections = [], {}
     for _ in range(FRAMES):
@@ -113,7 +113,7 @@ def test_realtime_plant_ticks_on_the_clock_and_reports_drops_and_latency(service
     k = Keys(loop_name)
     obs_sub = bus.subscribe(k.obs, kind="latest", size=4)
     cmd_pub = bus.publisher(k.cmd, kind="latest")
-    bus.liveliness_token(k.alive("actor"))
+    bus.liveliness_token(k.alive_token("actor", bus.zid))
     plant = services("plant", ["po4ao-plant", "--scenario", "tiny", "--realtime", "--loop", loop_name, "--listen", plant_endpoint,
                                "--frames", str(frames), "--summary-json", str(tmp_path / "s.json")])
     assert bus.wait_alive(k.alive("plant"), timeout_s=60), plant.output()

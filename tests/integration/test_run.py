@@ -199,7 +199,7 @@ def test_po4ao_up_serves_a_client_and_stops_on_ctrl_c(tmp_path):
     try:
         with Bus(BusConfig(loop=loop, connect=[ep]), role="client") as bus:
             k = Keys(loop)
-            assert bus.wait_alive(k.alive("plant"), timeout_s=120) and bus.wait_alive(k.alive("actor"), timeout_s=120)
+            assert bus.wait_alive(k.alive("plant"), timeout_s=120) and bus.wait_alive(k.alive_any("actor"), timeout_s=120)
             sub = bus.subscribe(k.obs, kind="latest", size=8)
             frames = []
             deadline = time.monotonic() + 60

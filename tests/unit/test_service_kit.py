@@ -181,7 +181,7 @@ def test_actor_integrator_answers_every_frame_and_rejects_bad_obs():
     with FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP)) as bus:
         svc = ActorService(cfg, bus, Keys(LOOP), controller="integrator", frames=30)
         thread, out = _start(svc)
-        assert plant.bus.wait_alive(plant.k.alive("actor"), timeout_s=10)
+        assert plant.bus.wait_alive(plant.k.alive_any("actor"), timeout_s=10)
         ref = Integrator(n, cfg.control.gain, cfg.control.leak)
         rng = np.random.default_rng(0)
         for f in range(30):
@@ -230,7 +230,7 @@ def test_actor_po4ao_swaps_weights_at_episode_boundaries_and_ships_replay():
     with FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP)) as bus:
         svc = ActorService(cfg, bus, k, controller="po4ao", frames=40)
         thread, out = _start(svc)
-        assert plant.bus.wait_alive(k.alive("actor"), timeout_s=10)
+        assert plant.bus.wait_alive(k.alive_any("actor"), timeout_s=10)
         versions = []
         for f in range(40):
             if f == 12:  # mid-episode 1 (the first policy episode): kept for the boundary at frame 20
