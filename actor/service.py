@@ -155,6 +155,7 @@ class ActorService:
         self.weights_offered = 0
         self.plant_restarts = 0
         self.weights_refused = 0
+        self.weights_superseded = 0
         self.weights_from_query = 0
         self.policy_swaps = 0
         self.rejected_obs = Rejections("Obs", log)
@@ -182,6 +183,8 @@ class ActorService:
             return False
         with self._pending_lock:
             self.weights_received += 1
+            if len(self._pending) == self._pending.maxlen:
+                self.weights_superseded += 1  # the oldest waiting one is dropped: newer ones came first
             self._pending.append(w)
         return True
 
@@ -274,6 +277,8 @@ class ActorService:
             "weights_offered": self.weights_offered,
             "plant_restarts": self.plant_restarts,
             "weights_refused": self.weights_refused,
+            "weights_superseded": self.weights_superseded,
+            "weights_from_query": self.weights_from_query,
             "policy_swaps": self.policy_swaps,
             "stale_obs": self.stale_obs,
             "missed_frames": self.missed_frames,

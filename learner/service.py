@@ -314,6 +314,7 @@ class LearnerService:
             self._resume()
             policy_pub = bus.publisher(k.policy, kind="reliable")
             bus.queryable(k.policy_latest, self._answer_latest)
+            self._number_after_the_loop()
             if self.trainer.version > 0:  # resumed: serve (and announce) the policy we have
                 self._publish_policy(policy_pub, trained=False)
             receiver = threading.Thread(target=self._receive, args=(sub,), name="learner-receive", daemon=True)
@@ -339,6 +340,35 @@ class LearnerService:
         finally:
             self.state = "stopped"
             status.stop(final=True)
+
+    def _number_after_the_loop(self, timeout_s: float = 2.5) -> None:
+        """Continue the version numbers after the newest policy the running actor has: a learner
+        killed after publishing a version but before checkpointing it (or one started without its
+        checkpoint) would otherwise publish numbers the actor refuses as not newer."""
+        k = self.keys
+        if not self.bus.alive(k.alive_any("actor"), timeout_s=0.5):
+            return
+        from po4ao.common.messages import Status
+
+        sub = self.bus.subscribe(k.status("actor"), kind="latest", size=4)
+        try:
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline and not self.stop.is_set():
+                sample = sub.recv(timeout_s=0.25)
+                if sample is None:
+                    continue
+                try:
+                    st = decode(sample.payload, Status, loop=k.loop)
+                except MessageError:
+                    continue
+                seen = int(st.counters.get("policy_version", 0))
+                if seen > self.trainer.version:
+                    log.warning("the actor runs policy version %d, newer than ours (%d): numbering continues after it",
+                                seen, self.trainer.version)
+                    self.trainer.version = seen
+                return
+        finally:
+            sub.close()
 
     def _build_trainer(self, mask: np.ndarray, modal_basis: np.ndarray, n_controlled: int):
         if self._make_trainer is not None:
