@@ -6,8 +6,10 @@
 - policy: a_t = pi_theta(s_t) once weights exist (the integrator until then), new weights taken only
   at episode boundaries, only if newer and of the same architecture;
 - guard: when the observation power exceeds guard_factor x the last warm-up episode's for
-  guard_frames consecutive frames, the integrator runs the rest of the episode (recording goes on:
-  those frames teach the model) and the policy is tried again next episode;
+  guard_frames consecutive frames (or the policy's output is not finite), the integrator runs the
+  rest of the episode (recording goes on: those frames teach the model), and that policy version is
+  not tried again: the policy comes back with the next newer version (the learner publishes one
+  every cycle, trained on the episode that tripped the guard);
 - every episode becomes one record (obs, applied actions), shipped by the service as a ReplayChunk.
 """
 
@@ -61,6 +63,8 @@ class EpisodeRunner:
         self._pending: tuple[Any, int] | None = None  # (prepared policy, version)
         self._finished: EpisodeRecord | None = None
         self.guard_events = 0
+        self.suspended_version = 0
+        """The policy version the guard took out of the loop (0: none): it waits for a newer one."""
         self.reference_power: float | None = None
         self._start_episode()
 
@@ -75,7 +79,7 @@ class EpisodeRunner:
 
     @property
     def controller(self) -> str:
-        if self.phase == "policy" and self.po4ao.policy is not None and not self._guarded:
+        if self._use_policy and not self._guarded:
             return self.po4ao.name
         return self.integrator.name
 
@@ -94,7 +98,8 @@ class EpisodeRunner:
         self._guarded = False
         self._over = 0
         self._sigma = self.noise_sigma(self.episode)
-        self._use_policy = self.phase == "policy" and self.po4ao.policy is not None
+        self._use_policy = (self.phase == "policy" and self.po4ao.policy is not None
+                            and self.po4ao.version != self.suspended_version)
 
     # -- the hot path --------------------------------------------------------------------------------
     def step(self, obs: np.ndarray) -> np.ndarray:
@@ -103,8 +108,7 @@ class EpisodeRunner:
         if self._use_policy and not self._guarded:
             a = self.po4ao.step(obs)
             if not np.all(np.isfinite(a)):  # broken weights: the integrator takes this frame and the episode
-                self._guarded = True
-                self.guard_events += 1
+                self._trip_guard()
                 a = self.integrator.step(obs)
             elif self.reference_power is not None:
                 self._guard(obs)
@@ -129,8 +133,13 @@ class EpisodeRunner:
         power = float(obs @ obs) / self.n_act
         self._over = self._over + 1 if power > self.hp.guard_factor * self.reference_power else 0
         if self._over >= self.hp.guard_frames:
-            self._guarded = True  # integrator for the rest of the episode
-            self.guard_events += 1
+            self._trip_guard()
+
+    def _trip_guard(self) -> None:
+        """The integrator for the rest of the episode; this policy version stays out until a newer one."""
+        self._guarded = True
+        self.guard_events += 1
+        self.suspended_version = self.po4ao.version
 
     def _close_episode(self) -> None:
         warm = self.phase == "warmup"

@@ -188,10 +188,10 @@ def test_policy_optimisation_beats_the_best_integrator_on_a_delayed_sinusoid():
     assert last < 0.5 * best, (last, best, runner.guard_events)
 
 
-def test_divergence_guard_hands_the_episode_to_the_integrator_and_retries_next_episode():
+def test_divergence_guard_hands_the_loop_to_the_integrator_until_a_newer_version():
     """A policy that pushes the DM away: once the observation power stays above guard_factor x the last
     warm-up episode's for guard_frames frames, the integrator runs the rest of the episode (recording
-    goes on) and the policy is tried again at the next episode."""
+    goes on), and the policy comes back only with a newer version."""
     cfg = config.Config()
     cfg.po4ao = _hp(episode_frames=50, warmup_episodes=2, warmup_noise=0.0, guard_factor=5.0, guard_frames=3)
     runner = EpisodeRunner(cfg, MASK, np.eye(N_ACT), N_ACT)
@@ -216,7 +216,16 @@ def test_divergence_guard_hands_the_episode_to_the_integrator_and_retries_next_e
     rec = runner.take_finished()
     assert rec.guard_fired and runner.guard_events == 1 and rec.obs.shape == (50, N_ACT)  # recorded through the switch
     assert controllers[:2] == ["po4ao", "po4ao"] and controllers[2] == "integrator"  # third loud frame trips it
-    assert runner.controller == "po4ao"  # next episode: the policy again
+    assert runner.suspended_version == 1
+    for _ in range(50):  # next episode, no new version: still the integrator, however quiet
+        runner.step(quiet)
+    rec = runner.take_finished()
+    assert rec.controller == "integrator" and not rec.guard_fired and runner.controller == "integrator"
+    assert runner.offer_weights(arch, tensors, 2)
+    for _ in range(50):
+        runner.step(quiet)
+    runner.take_finished()
+    assert runner.policy_version == 2 and runner.controller == "po4ao"  # the newer version is back in the loop
 
 
 def test_trainer_refuses_short_episodes_and_trains_when_warmup_episodes_were_missed():
