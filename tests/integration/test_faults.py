@@ -80,7 +80,7 @@ def _wait_status(bus, keys: Keys, service: str, pred, timeout_s: float):
 
 def test_ten_thousand_fuzzed_messages_reach_neither_the_dm_nor_the_replay(services, client_bus, loop_name, plant_endpoint, tmp_path):
     rng = np.random.default_rng(5)
-    frames = 6000  # paced at 500 Hz: 12 s of loop for the fuzzing of the command, replay and policy keys
+    frames = 8000  # paced at 500 Hz: 16 s of loop for the fuzzing of the command, replay and policy keys
     common = [*TINY, "--loop", loop_name]
     plant = services("plant", ["po4ao-plant", *common, "--listen", plant_endpoint, "--frames", str(frames), "--set", "plant.paced=true",
                                "--telemetry", str(tmp_path / "t.h5"), "--summary-json", str(tmp_path / "plant.json")])
@@ -107,8 +107,10 @@ def test_ten_thousand_fuzzed_messages_reach_neither_the_dm_nor_the_replay(servic
         "dtype": "<f4", "shape": [32], "data": np.full(32, np.nan, np.float32).tobytes()}}})
 
     # during the loop: the command key (a foreign publisher), the replay key, the policy key
-    cmd_pub = bus.publisher(k.cmd, kind="latest")
-    _fuzz(cmd_pub, [cmd, *_mutations(cmd, "command", rng)], PER_KEY, rng, 0.001)
+    # reliable publishers (BLOCK) for the fuzz of the latest-value keys too: a DROP publisher may
+    # shed samples under load, and then the counts could not be compared
+    cmd_pub = bus.publisher(k.cmd, kind="reliable")
+    _fuzz(cmd_pub, [cmd, *_mutations(cmd, "command", rng)], PER_KEY, rng, 0.002)
     replay_pub = bus.publisher(k.replay, kind="reliable")
     _fuzz(replay_pub, _mutations(chunk, "obs", rng), PER_KEY, rng, 0.0)
     policy_pub = bus.publisher(k.policy, kind="reliable")
@@ -122,7 +124,7 @@ def test_ten_thousand_fuzzed_messages_reach_neither_the_dm_nor_the_replay(servic
     # a stale frame: 50 frames back (an Obs more than RESTART_FRAMES back is, by design, a restarted plant)
     obs = encode(Obs(loop=loop_name, seq=0, t_ns=0, frame=frames - 50, obs=np.full(N_ACT, MARKER, np.float32),
                      residual_nm=1.0, safe_mode=False))
-    _fuzz(bus.publisher(k.obs, kind="latest"), [obs, *_mutations(obs, "obs", rng)], PER_KEY, rng, 0.002)
+    _fuzz(bus.publisher(k.obs, kind="reliable"), [obs, *_mutations(obs, "obs", rng)], PER_KEY, rng, 0.002)
     time.sleep(1.0)
     assert actor.stop() == 0, actor.output()[-3000:]
     assert learner.stop() == 0, learner.output()[-3000:]

@@ -196,6 +196,9 @@ def test_po4ao_up_serves_a_client_and_stops_on_ctrl_c(tmp_path):
     ep, loop = endpoint(free_port()), "up-test"
     proc = po4ao(["up", "--scenario", "tiny", "--controller", "integrator", "--listen", ep, "--loop", loop,
                   "--out", str(tmp_path)])
+    ready: list[str] = []
+    reader = threading.Thread(target=lambda: ready.append(proc.stdout.readline()), daemon=True)
+    reader.start()  # po4ao up prints its line once it has seen every service's token
     try:
         with Bus(BusConfig(loop=loop, connect=[ep]), role="client") as bus:
             k = Keys(loop)
@@ -208,10 +211,11 @@ def test_po4ao_up_serves_a_client_and_stops_on_ctrl_c(tmp_path):
                 if s is not None:
                     frames.append(decode(s.payload, Obs, loop=loop, n_act=69).frame)
             assert len(frames) == 20 and frames == sorted(frames)
+        reader.join(120)
     finally:
         proc.send_signal(signal.SIGINT)
     rc, stdout, err = finish(proc, 60)
     assert rc == 0, err
-    assert f"--connect {ep} --loop {loop}" in stdout
+    assert ready and f"--connect {ep} --loop {loop}" in ready[0]
     plant = json.loads((tmp_path / "plant.json").read_text())
     assert plant["cmd_frames"] >= 20 and plant["rejected_cmds"] == 0
