@@ -45,7 +45,7 @@ from po4ao.common.affinity import AffinityError
 from po4ao.common.integrator import Integrator
 from po4ao.common.keys import Keys
 from po4ao.common.messages import Cmd, MessageError, Obs, PolicyWeights, ReplayChunk, decode, encode
-from po4ao.common.rerun_log import ColumnBuffer, Recorder, add_rerun_args
+from po4ao.common.rerun_log import ColumnBuffer, Recorder, add_rerun_args, target_from_args
 from po4ao.common.servicekit import LatencyRing, Rejections, StatusPublisher, fetch_calibration
 
 from .pinning import place_actor
@@ -534,12 +534,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"po4ao-actor: {exc}", file=sys.stderr)
         return 2
 
+    try:
+        rerun_target = target_from_args(args, args.loop)
+    except ValueError as exc:
+        print(f"po4ao-actor: {exc}", file=sys.stderr)
+        return 2
 
     bus_cfg = cli.bus_config_from_args(args)
     with cli.stop_on_signals() as stop:
         from po4ao.common.bus import Bus
 
-        with Bus(bus_cfg, role="actor") as bus, Recorder("actor", args.rerun_target) as recorder:
+        with Bus(bus_cfg, role="actor") as bus, Recorder("actor", rerun_target) as recorder:
             service = ActorService(cfg, bus, Keys(bus_cfg.loop), controller=args.controller, frames=args.frames,
                                    wait_plant_s=args.wait_plant, wait_learner_s=args.wait_learner, stop=stop, placement=placement,
                                    recorder=recorder)

@@ -124,8 +124,8 @@ def setup_logging(level: str, service: str) -> None:
 
 
 def service_config(parser: argparse.ArgumentParser, argv: list[str] | None, service: str):
-    """Parse, set up logging and load the config: (args, cfg), or an exit code (2 on a config or
-    --rerun error, 0 after --print-config). A parser with --rerun gets `args.rerun_target`."""
+    """Parse, set up logging and load the config: (args, cfg), or an exit code (2 on a config error,
+    0 after --print-config)."""
     from po4ao.common import config
 
     args = parser.parse_args(argv)
@@ -138,14 +138,6 @@ def service_config(parser: argparse.ArgumentParser, argv: list[str] | None, serv
     if args.print_config:
         print(config.to_toml(cfg), end="")
         return 0
-    if hasattr(args, "rerun"):  # the services' --rerun, checked with the rest (default recording id: the loop)
-        from po4ao.common.rerun_log import target_from_args
-
-        try:
-            args.rerun_target = target_from_args(args, args.loop)
-        except ValueError as exc:
-            print(f"{parser.prog}: {exc}", file=sys.stderr)
-            return 2
     return args, cfg
 
 

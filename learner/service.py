@@ -41,7 +41,7 @@ from po4ao.common import config as config_mod
 from po4ao.common.affinity import AffinityError, pin_to_cpu, single_torch_thread
 from po4ao.common.keys import Keys
 from po4ao.common.messages import MessageError, PolicyWeights, ReplayChunk, decode, encode
-from po4ao.common.rerun_log import Recorder, add_rerun_args
+from po4ao.common.rerun_log import Recorder, add_rerun_args, target_from_args
 from po4ao.common.servicekit import Rejections, StatusPublisher, fetch_calibration
 
 from . import checkpoint as ckpt
@@ -490,12 +490,17 @@ def main(argv: list[str] | None = None) -> int:
             single_torch_thread()
     log.info("training on %s", device)
 
+    try:
+        rerun_target = target_from_args(args, args.loop)
+    except ValueError as exc:
+        print(f"po4ao-learner: {exc}", file=sys.stderr)
+        return 2
 
     bus_cfg = cli.bus_config_from_args(args)
     with cli.stop_on_signals() as stop:
         from po4ao.common.bus import Bus
 
-        with Bus(bus_cfg, role="learner") as bus, Recorder("learner", args.rerun_target) as recorder:
+        with Bus(bus_cfg, role="learner") as bus, Recorder("learner", rerun_target) as recorder:
             service = LearnerService(cfg, bus, Keys(bus_cfg.loop), device=device, checkpoint_path=args.checkpoint,
                                      checkpoint_every_s=args.checkpoint_every, max_versions=args.max_versions,
                                      wait_plant_s=args.wait_plant, stop=stop, recorder=recorder)

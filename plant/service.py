@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 import threading
 import time
 from collections import deque
@@ -30,7 +31,7 @@ from po4ao.common import cli
 from po4ao.common import config as config_mod
 from po4ao.common.keys import Keys
 from po4ao.common.messages import Calibration, Cmd, MessageError, Obs, Science, Status, decode, encode
-from po4ao.common.rerun_log import ColumnBuffer, Recorder, add_rerun_args
+from po4ao.common.rerun_log import ColumnBuffer, Recorder, add_rerun_args, target_from_args
 from po4ao.common.servicekit import Rejections
 from po4ao.common.telemetry import TelemetryWriter
 
@@ -383,6 +384,11 @@ def main(argv: list[str] | None = None) -> int:
     if isinstance(parsed, int):
         return parsed
     args, cfg = parsed
+    try:
+        rerun_target = target_from_args(args, args.loop)
+    except ValueError as exc:
+        print(f"po4ao-plant: {exc}", file=sys.stderr)
+        return 2
     if args.realtime:
         cfg.plant.mode = "realtime"
     summary_path = args.summary_json or (args.out / "summary.json" if args.out else None)
@@ -402,7 +408,7 @@ def main(argv: list[str] | None = None) -> int:
                                          stats_from=args.stats_from)
             else:
                 bus_cfg = cli.bus_config_from_args(args)
-                with Recorder("plant", args.rerun_target) as recorder:
+                with Recorder("plant", rerun_target) as recorder:
                     summary = _service(cfg, bus_cfg, args.frames, args.wait_actor, telemetry, stop, args.stats_from, recorder)
     finally:
         if telemetry is not None:
