@@ -64,6 +64,8 @@ class EpisodeRunner:
         self._finished: EpisodeRecord | None = None
         self.guard_events = 0
         self.suspended_version = 0
+        self.guard_reason = ""
+        """Why the guard last fired (for the service's log)."""
         """The policy version the guard took out of the loop (0: none): it waits for a newer one."""
         self.reference_power: float | None = None
         self._start_episode()
@@ -108,7 +110,7 @@ class EpisodeRunner:
         if self._use_policy and not self._guarded:
             a = self.po4ao.step(obs)
             if not np.all(np.isfinite(a)):  # broken weights: the integrator takes this frame and the episode
-                self._trip_guard()
+                self._trip_guard("the policy's output is not finite")
                 a = self.integrator.step(obs)
             elif self.reference_power is not None:
                 self._guard(obs)
@@ -133,10 +135,12 @@ class EpisodeRunner:
         power = float(obs @ obs) / self.n_act
         self._over = self._over + 1 if power > self.hp.guard_factor * self.reference_power else 0
         if self._over >= self.hp.guard_frames:
-            self._trip_guard()
+            self._trip_guard(f"observation power {power:.3g} above {self.hp.guard_factor:g} x the warm-up's "
+                             f"{self.reference_power:.3g} for {self._over} frames")
 
-    def _trip_guard(self) -> None:
+    def _trip_guard(self, reason: str) -> None:
         """The integrator for the rest of the episode; this policy version stays out until a newer one."""
+        self.guard_reason = reason
         self._guarded = True
         self.guard_events += 1
         self.suspended_version = self.po4ao.version

@@ -2,7 +2,9 @@
 
 Every frame it takes the plant's `Obs` from `plant/obs`, computes the full DM command v_t with its
 runner and publishes `Cmd` on `actor/cmd`; at each episode end it ships the episode's observations
-and actions as one `ReplayChunk` on `actor/replay` (reliable: nothing lost) and it takes new policy
+and actions as one `ReplayChunk` on `actor/replay` (reliable; the last `REPLAY_KEEP` stay fetchable
+by seq from `actor/replay/resend/<zid>`, so a chunk lost with an expired link is not lost to the
+learner) and it takes new policy
 weights from `learner/policy` (or, at start, from the `learner/policy/latest` queryable), which the
 runner swaps in only at an episode boundary, only if newer and of the same architecture.
 
@@ -64,6 +66,12 @@ RESTART_FRAMES = 100
 """An Obs this many frames before the last one means the plant restarted (not a late duplicate)."""
 RERUN_COLUMNS = ("latency_us", "step_us", "policy_version", "po4ao_in_loop", "warmup")
 """Per-frame values the actor buffers for rerun (sent as columns between episodes, plus jitter_us)."""
+REPLAY_KEEP = 32
+"""Shipped replay chunks kept for the `actor/replay/resend/<zid>` queryable: a learner that missed
+one (a link that expired drops what was in flight) fetches it from here. 32 PAPYRUS episodes are
+~60 MiB and a minute of loop at 500 Hz [chunks]."""
+RESEND_QUERY_MAX = 20
+"""Longest accepted resend query (a seq in ASCII digits) [bytes]."""
 RERUN_MAX_FRAMES = 4000
 """Frames buffered at most before a send when episodes are longer [frames]."""
 
@@ -167,6 +175,11 @@ class ActorService:
         self._pending_lock = threading.Lock()
         self._replay_q: queue.Queue = queue.Queue()
         self._replay_seq = 0
+        self._kept: collections.OrderedDict[int, bytes] = collections.OrderedDict()
+        self._kept_lock = threading.Lock()
+        self.replay_resent = 0
+        self.replay_resend_misses = 0
+        self.rejected_resend = Rejections("replay resend query", log)
         self.rerun = recorder or Recorder("actor", None)
         self._rr = ColumnBuffer(RERUN_COLUMNS, min(max(int(cfg.po4ao.episode_frames), 1), RERUN_MAX_FRAMES))
         self._rr_q: queue.Queue = queue.Queue()
@@ -231,12 +244,33 @@ class ActorService:
             except Exception:  # noqa: BLE001 - a closed bus at shutdown
                 log.exception("replay chunk of episode %s not published", rec.episode)
                 continue
+            with self._kept_lock:
+                self._kept[self._replay_seq] = payload
+                while len(self._kept) > REPLAY_KEEP:
+                    self._kept.popitem(last=False)
             self._replay_seq += 1
             self.replay_sent += 1
             self.replay_frames_sent += int(rec.obs.shape[0])
             log.debug("episode %d shipped: %d frames from frame %d, warm-up %s, policy %d, guard %s",
                       rec.episode, rec.obs.shape[0], rec.first_frame, rec.warmup, rec.policy_version,
                       getattr(rec, "guard_fired", False))
+
+    def _answer_resend(self, query: bytes | None) -> bytes | None:
+        """A learner asks for the chunk of one seq (bus thread): its bytes as shipped, or no reply
+        when it is no longer kept (or never was)."""
+        if query is None or not 0 < len(query) <= RESEND_QUERY_MAX or not query.isdigit():
+            self.rejected_resend.add("query", f"not a sequence number: {bytes(query or b'')[:40]!r}")
+            return None
+        seq = int(query)
+        with self._kept_lock:
+            payload = self._kept.get(seq)
+        if payload is None:
+            self.replay_resend_misses += 1
+            log.warning("replay seq %d asked again but not kept (the last %d are)", seq, REPLAY_KEEP)
+            return None
+        self.replay_resent += 1
+        log.info("replay seq %d sent again on request", seq)
+        return payload
 
     # -- rerun (sender thread: the per-frame path only stores into a preallocated buffer) ---------
     def _rerun_sender(self) -> None:
@@ -255,10 +289,6 @@ class ActorService:
 
     def _episode_closed(self, rec) -> None:
         self._replay_q.put(rec)
-        guard = getattr(rec, "guard_fired", False)
-        if guard:
-            log.info("episode %d: divergence guard fired (integrator for the rest of it); guard events so far %d",
-                     rec.episode, self.runner.guard_events)
 
     # -- status -----------------------------------------------------------------------------------
     def counters(self, last: int | None = STATUS_WINDOW) -> dict[str, float]:
@@ -273,6 +303,8 @@ class ActorService:
             "replay_frames": self.replay_frames_sent,
             "replay_unsendable": self.replay_unsendable,
             "replay_queued": self._replay_q.qsize(),
+            "replay_resent": self.replay_resent,
+            "replay_resend_misses": self.replay_resend_misses,
             "weights_received": self.weights_received,
             "weights_offered": self.weights_offered,
             "plant_restarts": self.plant_restarts,
@@ -289,6 +321,7 @@ class ActorService:
         }
         c.update(self.rejected_obs.counters("rejected_obs"))
         c.update(self.rejected_weights.counters("rejected_weights"))
+        c.update(self.rejected_resend.counters("rejected_resend"))
         c.update(self.latency.stats_us("latency_us", last))
         c.update(self.step_time.stats_us("step_us", last))
         if self.latency.n:
@@ -323,6 +356,8 @@ class ActorService:
             replay_pub = bus.publisher(k.replay, kind="reliable")
             sender = threading.Thread(target=self._replay_sender, args=(replay_pub,), name="actor-replay", daemon=True)
             sender.start()
+            if self.controller != "integrator":
+                bus.queryable(k.replay_resend(bus.zid), self._answer_resend)
             rr_sender = threading.Thread(target=self._rerun_sender, name="actor-rerun", daemon=True)
             if self.rerun.enabled:
                 rr_sender.start()
@@ -391,6 +426,7 @@ class ActorService:
         last_good = np.zeros(n_act, np.float32)
         last_frame = -1
         last_version = runner.policy_version
+        guard_events = runner.guard_events
         seq = 0
         rr_on, rr_buf, wall = self.rerun.enabled, self._rr, time.time_ns
         prepare_next = getattr(runner, "prepare_next", None)  # the PO4AO runner's between-frames work
@@ -459,6 +495,11 @@ class ActorService:
                 prepare_next()
             if rr_on:  # a few array stores; rerun itself is called from its own thread
                 rr_buf.add(frame, wall(), (t3 - t0) / 1e3, (t2 - t1) / 1e3, version, controller == "po4ao", runner.phase == "warmup")
+            if runner.guard_events != guard_events:  # said at once, and why
+                guard_events = runner.guard_events
+                log.warning("divergence guard at frame %d: %s; the integrator runs the rest of episode %d and policy "
+                            "version %d stays out of the loop until a newer one arrives (guard events: %d)",
+                            frame, runner.guard_reason, runner.episode, runner.suspended_version, guard_events)
             if runner.policy_version != last_version:  # a new policy took over at this boundary
                 last_version = runner.policy_version
                 self.policy_swaps += 1

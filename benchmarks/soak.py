@@ -9,8 +9,9 @@ learner's replay fills (up to `po4ao.replay_episodes` policy episodes); the grow
 `--settle-minutes` to the end. At the end SIGTERM stops the services (newest first) and the script
 reports, from the services' own summaries and logs:
 - resident memory growth per service over the judged span [%] (target < 5 %);
-- lost replay chunks: the learner's sequence gaps, and chunks the actor shipped minus chunks the
-  learner received (target 0);
+- lost replay chunks: chunks the actor shipped minus chunks the learner received, and the ones the
+  learner gave up looking for (target 0); also its sequence gaps (chunks found missing on the way)
+  and how many of those it recovered from the actor's resend queryable or got late;
 - exceptions: tracebacks or ERROR lines in any log (target none);
 - frames, frame rate, policy versions, safe-mode frames.
 Prints a markdown block for docs/benchmarks.md and writes soak.json into the output folder.
@@ -87,7 +88,9 @@ def main() -> int:
         "rss_growth_pct": growth, "rss_mib_judged_start": {s: judged[0][s] / 1024 for s in growth},
         "rss_mib_end": {s: judged[-1][s] / 1024 for s in growth},
         "replay_chunks_shipped": actor["replay_chunks"], "replay_chunks_received": learner["replay_chunks"],
-        "seq_gaps": learner["seq_gaps"], "errors": errors, "samples": samples,
+        "seq_gaps": learner["seq_gaps"], "chunks_recovered": learner["chunks_recovered"],
+        "chunks_late": learner["chunks_late"], "chunks_abandoned": learner["chunks_abandoned"],
+        "errors": errors, "samples": samples,
     }
     (out / "soak.json").write_text(json.dumps(result, indent=2) + "\n")
     lost = actor["replay_chunks"] - learner["replay_chunks"]
@@ -99,9 +102,10 @@ def main() -> int:
         print(f"| {s} | {result['rss_mib_judged_start'][s]:.0f} | {result['rss_mib_end'][s]:.0f} | {growth[s]:+.2f} |")
     print(f"\nframes {plant['frames']} ({result['frames_per_s']:.0f}/s), safe-mode frames {plant['safe_mode_frames']}, "
           f"policy versions {learner['versions_published']}, replay chunks shipped {actor['replay_chunks']} / received "
-          f"{learner['replay_chunks']} (lost {lost}), sequence gaps {learner['seq_gaps']}, exits {exits}, "
+          f"{learner['replay_chunks']} (lost {lost}), sequence gaps {learner['seq_gaps']} (recovered "
+          f"{learner['chunks_recovered']}, late {learner['chunks_late']}, abandoned {learner['chunks_abandoned']}), exits {exits}, "
           f"log errors {sum(len(v) for v in errors.values())}")
-    ok = all(g < 5 for g in growth.values()) and lost == 0 and learner["seq_gaps"] == 0 and not errors
+    ok = all(g < 5 for g in growth.values()) and lost == 0 and learner["chunks_abandoned"] == 0 and not errors
     return 0 if ok else 1
 
 

@@ -44,6 +44,13 @@ def check_service(service: object) -> str:
     return service  # type: ignore[return-value]
 
 
+def check_zid(zid: object) -> str:
+    """Return `zid` if it can be one key chunk naming a Zenoh session, else raise ValueError."""
+    if not isinstance(zid, str) or not zid or "/" in zid or any(c in zid for c in "*$?#"):
+        raise ValueError(f"not a Zenoh id: {zid!r}")
+    return zid
+
+
 class Keys:
     """The key expressions of one loop."""
 
@@ -83,9 +90,12 @@ class Keys:
     def alive_token(self, service: str, zid: str) -> str:
         """Key of the liveliness token of one instance, naming its Zenoh session: the plant takes
         commands only from a session that holds an actor token (`alive_any`)."""
-        if not zid or "/" in zid or any(c in zid for c in "*$?#"):
-            raise ValueError(f"not a Zenoh id: {zid!r}")
-        return f"{self.alive(service)}/{zid}"
+        return f"{self.alive(service)}/{check_zid(zid)}"
+
+    def replay_resend(self, zid: str) -> str:
+        """Queryable of one actor session: a replay chunk it shipped, by seq (the query's payload,
+        ASCII digits), for a learner that missed it (a link that expired drops what was in flight)."""
+        return f"{self.replay}/resend/{check_zid(zid)}"
 
     def alive_any(self, service: str) -> str:
         """Key expression matching a service's token with or without an instance id."""

@@ -7,6 +7,11 @@ Flow: fetch the plant's calibration (`plant/calibration`, retried), build the `T
   logged), checks the sequence numbers (a gap means chunks were lost (or rejected): counted in `seq_gaps`, logged;
   a new publisher or a restarted actor starts a new sequence, counted in `seq_restarts`) and queues
   the decoded chunks;
+- a recovery thread asks the actor again for every missing chunk (`actor/replay/resend/<zid>`, which
+  keeps the actor's last 32): Zenoh loses what is in flight when a link expires under starvation,
+  and a reliable publisher alone does not bring it back. The actor's status (its count of chunks
+  shipped) shows a loss after the newest chunk too. Recovered, late and abandoned chunks are
+  counted;
 - the main thread drains that queue into the Trainer before every cycle and, once the warm-up
   episodes are in, runs training cycles back to back (new data or not: the model and the policy keep
   improving on the replay); after each cycle it publishes `PolicyWeights` (version = trainer.version,
@@ -40,7 +45,7 @@ from po4ao.common import cli
 from po4ao.common import config as config_mod
 from po4ao.common.affinity import AffinityError, pin_to_cpu, single_torch_thread
 from po4ao.common.keys import Keys
-from po4ao.common.messages import MessageError, PolicyWeights, ReplayChunk, decode, encode
+from po4ao.common.messages import MessageError, PolicyWeights, ReplayChunk, Status, decode, encode
 from po4ao.common.rerun_log import Recorder, add_rerun_args, target_from_args
 from po4ao.common.servicekit import Rejections, StatusPublisher, fetch_calibration
 
@@ -50,6 +55,14 @@ log = logging.getLogger("po4ao.learner")
 
 DEVICES = ("auto", "cpu", "cuda")
 """Values of --device."""
+RECOVER_PERIOD_S = 1.0
+"""How often missing replay chunks are asked for again, from the actor's resend queryable [s]."""
+RECOVER_GIVE_UP_S = 30.0
+"""A missing chunk not recovered this long after it was found missing is given up [s] (the actor
+keeps its last 32 chunks: a minute of PAPYRUS episodes)."""
+TAIL_GRACE_S = 2.0
+"""The actor's status says it shipped chunk n: if chunk n is not here this long after that status,
+it is missing (lost after the last chunk received, so no later chunk shows the gap) [s]."""
 HISTORY_CYCLES = 100_000
 """Training cycles the summary's learning curve keeps (the newest) [cycles]."""
 
@@ -66,42 +79,94 @@ def resolve_device(choice: str) -> str:
 
 
 class SeqTracker:
-    """Sequence numbers of one key: gaps (lost chunks) and restarts (a new publisher, or seq going back)."""
+    """Sequence numbers of one key: gaps, restarts (a new publisher, or seq going back), duplicates,
+    and the missing numbers of the current publisher until they are recovered, arrive late or are
+    given up."""
 
     def __init__(self) -> None:
         self.source: str | None = None
         self.last: int | None = None
         self.gaps = 0
-        """Sequence numbers missing between consecutive accepted chunks of one publisher: lost on
-        the way, or rejected here (an undecodable chunk's seq cannot be read) [chunks]."""
+        """Sequence numbers found missing (between accepted chunks, or after the last one when the
+        publisher's status says it sent more): lost on the way, or rejected here (an undecodable
+        chunk's seq cannot be read) [chunks]."""
         self.gap_events = 0
         self.restarts = 0
         self.duplicates = 0
+        self.late = 0
+        """Missing numbers that arrived after all, out of order [chunks]."""
+        self.recovered = 0
+        """Missing numbers fetched from the publisher's resend queryable [chunks]."""
+        self.abandoned = 0
+        """Missing numbers given up: not recovered in time, or their publisher went away [chunks]."""
+        self.missing: dict[int, float] = {}
+        """seq -> when it was found missing [monotonic s], of the current publisher."""
+        self._fetched: set[int] = set()
 
-    def check(self, seq: int, source: str | None) -> tuple[str, int]:
+    def check(self, seq: int, source: str | None, now: float | None = None) -> tuple[str, int]:
         """(verdict, missing): verdict 'ok', 'gap' (missing > 0 chunks lost before this one),
-        'restart' (a new publisher, or seq back to an earlier value) or 'duplicate'."""
+        'late' (a missing one after all), 'restart' (a new publisher, or seq back to an earlier
+        value) or 'duplicate'."""
+        now = time.monotonic() if now is None else now
         if self.last is None or (source is not None and source != self.source):
             fresh = self.last is None
-            self.source, self.last = source, seq
+            self._new_sequence(seq, source)
             if fresh:
                 return "ok", 0  # a stream joined under way: what came before was not ours to see
             self.restarts += 1
             return "restart", 0
-        if seq == self.last:
+        if seq == self.last or seq in self._fetched:
             self.duplicates += 1
             return "duplicate", 0
         if seq < self.last:
+            if self.missing.pop(seq, None) is not None:
+                self.late += 1
+                return "late", 0
             self.restarts += 1
-            self.last = seq
+            self._new_sequence(seq, source)
             return "restart", 0
-        missing = seq - self.last - 1
+        missing = self._mark_missing(seq, now)
         self.last = seq
-        if missing:
-            self.gaps += missing
+        return ("gap", missing) if missing else ("ok", 0)
+
+    def note_sent(self, n_sent: int, source: str | None, now: float | None = None) -> int:
+        """The publisher `source` reports seqs 0..n_sent-1 sent: the ones after `last` are missing
+        (call it with a report old enough for those chunks to have arrived). Returns how many."""
+        if source is None or source != self.source or self.last is None or n_sent - 1 <= self.last:
+            return 0
+        missing = self._mark_missing(n_sent, time.monotonic() if now is None else now)
+        self.last = n_sent - 1
+        return missing
+
+    def take_recovered(self, seq: int) -> bool:
+        """A fetched chunk of seq: True if it was still missing (then it counts as recovered)."""
+        if self.missing.pop(seq, None) is None:
+            return False
+        self._fetched.add(seq)
+        self.recovered += 1
+        return True
+
+    def give_up(self, older_than: float) -> list[int]:
+        """Stop looking for the missing numbers found before `older_than` [monotonic s]."""
+        gone = [q for q, t in self.missing.items() if t < older_than]
+        for q in gone:
+            del self.missing[q]
+        self.abandoned += len(gone)
+        return gone
+
+    def _mark_missing(self, upto: int, now: float) -> int:
+        n = upto - self.last - 1
+        if n > 0:
+            self.missing.update(dict.fromkeys(range(self.last + 1, upto), now))
+            self.gaps += n
             self.gap_events += 1
-            return "gap", missing
-        return "ok", 0
+        return max(n, 0)
+
+    def _new_sequence(self, seq: int, source: str | None) -> None:
+        self.abandoned += len(self.missing)  # the old sequence's publisher cannot be asked any more
+        self.missing.clear()
+        self._fetched.clear()
+        self.source, self.last = source, seq
 
 
 class LearnerService:
@@ -128,6 +193,7 @@ class LearnerService:
         self.state = "starting"
         self.rejected = Rejections("ReplayChunk", log)
         self.seq = SeqTracker()
+        self._seq_lock = threading.Lock()
         self._queue: collections.deque = collections.deque()
         self._queue_cv = threading.Condition()
         self._latest: bytes | None = None
@@ -168,21 +234,79 @@ class LearnerService:
             except MessageError as exc:
                 self.rejected.add(exc.reason, str(exc))
                 continue
-            verdict, missing = self.seq.check(chunk.seq, sample.source)
+            with self._seq_lock:
+                verdict, missing = self.seq.check(chunk.seq, sample.source)
             if verdict == "gap":
                 log.warning("replay: %d chunk(s) missing before seq %d (episode %d; lost on the way or rejected "
-                            "here); %d missing so far",
+                            "here; asking the actor again); %d missing so far",
                             missing, chunk.seq, chunk.episode, self.seq.gaps)
+            elif verdict == "late":
+                log.info("replay: missing seq %d arrived late", chunk.seq)
             elif verdict == "restart":
                 log.info("replay: new sequence from %s at seq %d (actor restarted?)", sample.source, chunk.seq)
             elif verdict == "duplicate":
                 self.rejected.add("duplicate", f"ReplayChunk seq {chunk.seq} received twice")
                 continue
-            self.chunks_received += 1
-            self.frames_received += int(chunk.obs.shape[0])
-            with self._queue_cv:
-                self._queue.append(chunk)
-                self._queue_cv.notify()
+            self._accept(chunk)
+
+    def _accept(self, chunk: ReplayChunk) -> None:
+        self.chunks_received += 1
+        self.frames_received += int(chunk.obs.shape[0])
+        with self._queue_cv:
+            self._queue.append(chunk)
+            self._queue_cv.notify()
+
+    # -- recovery thread ----------------------------------------------------------------------------
+    def _recover(self, status_sub) -> None:
+        """Every RECOVER_PERIOD_S: turn the actor's older shipped counts into missing numbers (tail
+        losses), ask its resend queryable for each missing chunk, give up on old ones."""
+        reports: collections.deque[tuple[float, int, str]] = collections.deque()
+        while not self.stop.wait(RECOVER_PERIOD_S):
+            now = time.monotonic()
+            while (sample := status_sub.try_recv()) is not None:
+                try:
+                    st = decode(sample.payload, Status, loop=self.keys.loop)
+                except MessageError:
+                    continue  # a status is informative here: the actor's own decoders reject bad ones
+                if sample.source is not None and "replay_chunks" in st.counters:
+                    reports.append((now, int(st.counters["replay_chunks"]), sample.source))
+            with self._seq_lock:
+                while reports and reports[0][0] <= now - TAIL_GRACE_S:
+                    _, n_sent, source = reports.popleft()
+                    if (n := self.seq.note_sent(n_sent, source, now)):
+                        log.warning("replay: the actor shipped %d chunk(s) after seq %d that never came; asking again",
+                                    n, n_sent - 1 - n)
+                wanted, source = sorted(self.seq.missing), self.seq.source
+            for seq in wanted:
+                self._fetch(seq, source)
+            with self._seq_lock:
+                gone = self.seq.give_up(now - RECOVER_GIVE_UP_S)
+            if gone:
+                log.error("replay: %d chunk(s) lost for good (seq %s): not recovered in %.0f s", len(gone),
+                          ", ".join(map(str, gone[:10])), RECOVER_GIVE_UP_S)
+
+    def _fetch(self, seq: int, source: str | None) -> None:
+        if source is None or self.stop.is_set():
+            return
+        try:
+            replies = self.bus.get(self.keys.replay_resend(source), payload=str(seq).encode(), timeout_s=2.0)
+        except ValueError:  # a source that cannot name a key: nothing to ask
+            return
+        for payload in replies:
+            try:
+                chunk = decode(payload, ReplayChunk, loop=self.keys.loop, n_act=self.n_act)
+            except MessageError as exc:
+                self.rejected.add(exc.reason, f"resent seq {seq}: {exc}")
+                continue
+            if chunk.seq != seq:
+                self.rejected.add("resend_seq", f"asked for seq {seq}, got {chunk.seq}")
+                continue
+            with self._seq_lock:
+                fresh = self.seq.take_recovered(seq)
+            if fresh:
+                log.info("replay: seq %d (episode %d) recovered from the actor", seq, chunk.episode)
+                self._accept(chunk)
+            return
 
     def _drain(self) -> int:
         """Move the queued chunks into the Trainer (main thread); returns how many were added."""
@@ -277,6 +401,10 @@ class LearnerService:
             "seq_gaps": self.seq.gaps,
             "seq_gap_events": self.seq.gap_events,
             "seq_restarts": self.seq.restarts,
+            "chunks_recovered": self.seq.recovered,
+            "chunks_late": self.seq.late,
+            "chunks_abandoned": self.seq.abandoned,
+            "chunks_missing": len(self.seq.missing),
             "warmup_done": int(bool(t.warmup_done)) if t is not None else 0,
         }
         for k, v in self.last_stats.items():  # the Trainer's: dynamics_loss, policy_loss, cycle_s, replay_frames
@@ -319,6 +447,9 @@ class LearnerService:
                 self._publish_policy(policy_pub, trained=False)
             receiver = threading.Thread(target=self._receive, args=(sub,), name="learner-receive", daemon=True)
             receiver.start()
+            recoverer = threading.Thread(target=self._recover, args=(bus.subscribe(k.status("actor"), kind="latest", size=8),),
+                                         name="learner-recover", daemon=True)
+            recoverer.start()
             bus.liveliness_token(k.alive("learner"))
             self.state = "waiting_warmup"
             log.info("learner ready: loop %r, device %s, %d actuators, %d controlled modes, version %d",
@@ -330,6 +461,7 @@ class LearnerService:
                 self.stop.set()
                 sub.close()
                 receiver.join(timeout=5)
+                recoverer.join(timeout=5)
                 if self.trainer is not None and self.cycles:
                     try:
                         self._save("exit")
@@ -348,8 +480,6 @@ class LearnerService:
         k = self.keys
         if not self.bus.alive(k.alive_any("actor"), timeout_s=0.5):
             return
-        from po4ao.common.messages import Status
-
         sub = self.bus.subscribe(k.status("actor"), kind="latest", size=4)
         try:
             deadline = time.monotonic() + timeout_s

@@ -21,7 +21,6 @@ import logging
 import sys
 import threading
 import time
-from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +31,7 @@ from po4ao.common import config as config_mod
 from po4ao.common.keys import Keys
 from po4ao.common.messages import Calibration, Cmd, MessageError, Obs, Science, Status, decode, encode
 from po4ao.common.rerun_log import ColumnBuffer, Recorder, add_rerun_args, target_from_args
-from po4ao.common.servicekit import Rejections
+from po4ao.common.servicekit import LatencyRing, Rejections
 from po4ao.common.telemetry import TelemetryWriter
 
 from .runner import PlantLoop, run_standalone
@@ -68,7 +67,7 @@ class PlantService:
         self.stale_cmds = 0
         self.dropped_frames = 0
         self.cmd_frames = 0
-        self.latency_us: deque[float] = deque(maxlen=50_000)
+        self.timing = LoopTiming(loop.stats_from)
         self.safe_mode = False
         self.state = "starting"
         self._actor_alive = threading.Event()
@@ -226,12 +225,13 @@ class PlantService:
                 wait = timeout if not self.safe_mode else min(timeout, max(10 * period, 0.02))
             cmd = self._take_cmd(frame, wait)
             if cmd is not None:
-                self.latency_us.append((time.perf_counter_ns() - t_pub) / 1e3)
+                self.timing.frame(frame, time.perf_counter_ns() - t_pub, False, _policy_in_loop(cmd) > 0)
                 self.cmd_frames += 1
                 self._set_safe_mode(False)
                 command = np.asarray(cmd.command, dtype=float)
                 self.loop.advance(command, policy_version=_policy_in_loop(cmd))
             else:
+                self.timing.frame(frame, None, False, False)
                 self._set_safe_mode(True, "no live actor" if not self._actor_alive.is_set() else f"no command within {wait:.3f} s")
                 command = self.loop.internal_command()
                 self.loop.advance(command, safe_mode=True)
@@ -251,7 +251,7 @@ class PlantService:
             deadline = next_tick + period
             cmd = self._take_cmd(frame, max(deadline - time.perf_counter(), 0.0))
             if cmd is not None:
-                self.latency_us.append((time.perf_counter_ns() - t_pub) / 1e3)
+                self.timing.frame(frame, time.perf_counter_ns() - t_pub, False, _policy_in_loop(cmd) > 0)
                 self.cmd_frames += 1
                 self._set_safe_mode(False)
                 held = np.asarray(cmd.command, dtype=float)
@@ -260,9 +260,11 @@ class PlantService:
                 n_held = 0
             elif self._actor_alive.is_set() and held is not None and n_held < max_held:
                 self.dropped_frames += 1  # missed its tick: hold the last command
+                self.timing.frame(frame, None, True, held_version > 0)
                 command, safe = held, False
                 n_held += 1
             else:
+                self.timing.frame(frame, None, False, False)
                 why = "no live actor" if not self._actor_alive.is_set() else (
                     "no command yet" if held is None and n_held == 0 else f"no command for {max_held} ticks")
                 self._set_safe_mode(True, why)
@@ -300,8 +302,15 @@ class PlantService:
             self.rerun.send(self._rr)
 
     # -- reporting -----------------------------------------------------------------------------------
+    def timing_summary(self) -> dict[str, float]:
+        """The loop's timing over the statistics window (the summary's `window_*`)."""
+        t = self.timing
+        out = {"window_frames": t.frames, "window_dropped_frames": t.dropped, "window_policy_frames": t.policy,
+               "window_dropped_share": t.dropped / t.frames if t.frames else 0.0}
+        out.update(t.window.stats_us("window_latency_us"))
+        return out
+
     def counters(self) -> dict[str, float]:
-        lat = np.asarray(self.latency_us) if self.latency_us else np.array([np.nan])
         f = self.loop.current
         c: dict[str, float] = {
             "frames": self.loop.n_recorded,
@@ -313,10 +322,7 @@ class PlantService:
             "residual_nm": float(f.residual_nm) if f is not None else 0.0,
             "saturated_actuators": float(f.n_saturated) if f is not None else 0.0,
         }
-        if self.latency_us:
-            c["latency_us_p50"] = float(np.percentile(lat, 50))
-            c["latency_us_p99"] = float(np.percentile(lat, 99))
-            c["latency_us_max"] = float(np.max(lat))
+        c.update(self.timing.recent.stats_us("latency_us"))
         for reason, n in self.rejected.by_reason.items():
             c[f"rejected_{reason}"] = n
         return c
@@ -333,8 +339,36 @@ class PlantService:
 
     def summary(self) -> dict[str, Any]:
         extra: dict[str, Any] = {k: v for k, v in self.counters().items() if k not in ("residual_nm", "saturated_actuators")}
+        extra.update(self.timing_summary())
         extra.update(mode=self.cfg.plant.mode, loop=self.keys.loop, paced=bool(self.cfg.plant.paced))
         return self.loop.finish(extra)
+
+
+class LoopTiming:
+    """The loop's timing as the plant sees it: obs published -> valid command taken, per answered
+    frame, and the frames dropped (realtime: no command by the tick), over the newest frames (the
+    status) and over the statistics window (from `stats_from` on: the summary's `window_*`)."""
+
+    def __init__(self, stats_from: int, window_size: int = 1 << 17):
+        self.stats_from = stats_from
+        self.recent = LatencyRing(1 << 16)
+        self.window = LatencyRing(window_size)
+        """Latencies of the window's answered frames [ns] (its newest `window_size` when longer)."""
+        self.frames = 0
+        self.dropped = 0
+        self.policy = 0
+        """Window frames whose command came from a learned policy (PO4AO in the loop) [frames]."""
+
+    def frame(self, frame: int, latency_ns: int | None, dropped: bool, policy: bool) -> None:
+        if latency_ns is not None:
+            self.recent.add(latency_ns)
+        if frame < self.stats_from:
+            return
+        self.frames += 1
+        self.dropped += dropped
+        self.policy += policy
+        if latency_ns is not None:
+            self.window.add(latency_ns)
 
 
 def _sleep_until(t: float) -> None:

@@ -12,10 +12,13 @@ import msgpack
 import numpy as np
 import pytest
 
+from po4ao.common import config
 from po4ao.common.geometry import DMGeometry
 from po4ao.common.keys import Keys
 from po4ao.common.messages import Cmd, Obs, PolicyWeights, ReplayChunk, Status, decode, encode
-from po4ao.common.networks import Policy, make_arch, policy_tensors
+from po4ao.common.networks import Policy, make_arch, modal_filter, policy_tensors
+from po4ao.common.rerun_log import entity_rows
+from po4ao.common.servicekit import fetch_calibration
 
 TINY = ["--scenario", "tiny", "--set", "po4ao.episode_frames=200", "--set", "po4ao.warmup_episodes=2",
         "--set", "po4ao.pretrain_cycles=1", "--set", "plant.cmd_timeout_s=0.3"]
@@ -217,3 +220,148 @@ def test_learner_killed_actor_keeps_control_and_a_restarted_learner_resumes(serv
     # newer versions kept coming; at most the restarted learner's re-announcement of its resumed
     # version was refused (the actor had it already)
     assert a["policy_version"] > v_actor and a["rejected_weights"] == 0 and a["weights_refused"] <= 1
+
+
+def test_replay_lost_with_an_expired_link_is_recovered_from_the_actor(services, client_bus, loop_name, plant_endpoint, tmp_path):
+    """The learner is frozen (SIGSTOP) for 4 s, past the 1 s link lease: Zenoh drops its links and
+    the chunks the actor ships meanwhile are lost on the way. Resumed, the learner finds them
+    missing and fetches every one from the actor's resend queryable: none is lost for good."""
+    frames = 6000  # paced: 12 s of loop, 30 episodes of 200 frames
+    common = [*TINY, "--loop", loop_name]
+    plant = services("plant", ["po4ao-plant", *common, "--listen", plant_endpoint, "--frames", str(frames),
+                               "--set", "plant.paced=true"])
+    learner = services("learner", ["po4ao-learner", *common, "--connect", plant_endpoint, "--device", "cpu",
+                                   "--summary-json", str(tmp_path / "learner.json")])
+    actor = services("actor", ["po4ao-actor", *common, "--connect", plant_endpoint, "--wait-learner", "60",
+                               "--summary-json", str(tmp_path / "actor.json")])
+    bus = client_bus("client")
+    k = Keys(loop_name)
+    assert _wait_status(bus, k, "learner", lambda st: st.counters.get("replay_chunks", 0) >= 3, 120) is not None
+    learner.proc.send_signal(signal.SIGSTOP)
+    try:
+        time.sleep(4.0)
+    finally:
+        learner.proc.send_signal(signal.SIGCONT)
+    assert plant.wait(300) == 0, plant.output()[-3000:]
+    shipped = _wait_status(bus, k, "actor", lambda st: True, 10).counters["replay_chunks"]
+    st = _wait_status(bus, k, "learner", lambda s: s.counters.get("replay_chunks") == shipped and s.counters.get("chunks_missing") == 0, 60)
+    assert st is not None, learner.output()[-3000:]
+    assert actor.stop() == 0 and learner.stop(timeout=60) == 0
+    a = json.loads((tmp_path / "actor.json").read_text())
+    lr = json.loads((tmp_path / "learner.json").read_text())
+    assert lr["seq_gaps"] >= 1, "the freeze lost nothing: the test did not test recovery"
+    assert lr["replay_chunks"] == a["replay_chunks"] == shipped and lr["chunks_abandoned"] == 0
+    assert lr["chunks_recovered"] + lr["chunks_late"] == lr["seq_gaps"] and a["replay_resent"] >= lr["chunks_recovered"]
+    assert lr["rejected_chunks"] == 0 and lr["seq_restarts"] == 0
+
+
+def _runaway_policy(cfg, cal, gain: float = 0.5) -> dict:
+    """A policy whose action is +gain x o_t (the integrator's sign reversed): it pushes the DM away.
+    Layer 1 splits o_t into its positive and negative parts, layer 2 passes them on, layer 3 adds
+    them back: leaky ReLU(x) - leaky ReLU(-x) = 1.01 x."""
+    hp = cfg.po4ao
+    arch = make_arch(cal.mask, hp.history, hp.filters, hp.action_clip)
+    policy = Policy(arch, modal_filter(cal.modal_basis, cal.n_controlled))
+    t = policy_tensors(policy)
+    for name in t:
+        if name.startswith("net."):
+            t[name] = np.zeros_like(t[name])
+    t["net.0.weight"][0, 0, 1, 1], t["net.0.weight"][1, 0, 1, 1] = 1.0, -1.0
+    t["net.2.weight"][0, 0, 1, 1] = t["net.2.weight"][1, 1, 1, 1] = 1.0
+    t["net.4.weight"][0, 0, 1, 1], t["net.4.weight"][0, 1, 1, 1] = gain, -gain
+    return {"arch": arch, "tensors": t}
+
+
+def test_divergence_guard_hands_the_loop_to_the_integrator_until_a_newer_policy(services, client_bus, loop_name, plant_endpoint, tmp_path):
+    """A test session plays the learner and publishes a policy that pushes the DM away. The actor
+    takes it at an episode boundary; within a few frames the guard hands the loop to the integrator,
+    logs why, and keeps that version out for the following episodes; a newer version is tried at
+    the next boundary (and, as bad, guarded again). The plant never goes to safe mode."""
+    ep, frames = 200, 5000
+    common = [*TINY, "--loop", loop_name]
+    plant = services("plant", ["po4ao-plant", *common, "--listen", plant_endpoint, "--frames", str(frames),
+                               "--set", "plant.paced=true", "--summary-json", str(tmp_path / "plant.json")])
+    actor = services("actor", ["po4ao-actor", *common, "--connect", plant_endpoint, "--summary-json", str(tmp_path / "actor.json")])
+    bus = client_bus("client")
+    k = Keys(loop_name)
+    cmds = bus.subscribe(k.cmd, kind="fifo", size=100_000)
+    cal = fetch_calibration(bus, k, timeout_s=60)
+    assert cal is not None and bus.wait_alive(k.alive_any("actor"), timeout_s=60)
+    bad = _runaway_policy(config.load("tiny", ["po4ao.episode_frames=200"]), cal)
+    policy_pub = bus.publisher(k.policy, kind="reliable")
+    time.sleep(0.5)  # the publisher's route reaches the actor
+    policy_pub.put(encode(PolicyWeights(loop=loop_name, seq=0, policy_version=1, **bad)))
+    st = _wait_status(bus, k, "actor", lambda s: s.counters.get("guard_events", 0) >= 1, 60)
+    assert st is not None, actor.output()[-3000:]
+    guarded_in = int(st.counters["episodes"])
+    assert _wait_status(bus, k, "actor", lambda s: s.counters["episodes"] >= guarded_in + 3, 30) is not None
+    policy_pub.put(encode(PolicyWeights(loop=loop_name, seq=1, policy_version=2, **bad)))
+    assert _wait_status(bus, k, "actor", lambda s: s.counters.get("guard_events", 0) >= 2, 60) is not None
+    assert plant.wait(120) == 0, plant.output()[-3000:]
+    assert actor.stop() == 0
+
+    seen = [decode(s.payload, Cmd, loop=loop_name, n_act=N_ACT) for s in cmds.drain()]
+    by_frame = {c.frame: (c.controller, c.policy_version) for c in seen}
+    po4ao = {v: sorted(f for f, (c, pv) in by_frame.items() if c == "po4ao" and pv == v) for v in (1, 2)}
+    for v in (1, 2):
+        f = po4ao[v]
+        # taken at an episode boundary, and guarded within the same episode after a few frames
+        assert f and f[0] % ep == 0 and f[-1] - f[0] + 1 == len(f) and 5 <= len(f) < 100, (v, f[:3], len(f))
+        assert by_frame.get(f[-1] + 1) == ("integrator", v)  # the rest of the episode: the integrator
+    # between the two: only the integrator, for at least 3 whole episodes (version 1 stayed out)
+    between = [by_frame[f][0] for f in range(po4ao[1][-1] + 1, po4ao[2][0]) if f in by_frame]
+    assert set(between) == {"integrator"} and po4ao[2][0] - po4ao[1][0] >= 4 * ep
+    a = json.loads((tmp_path / "actor.json").read_text())
+    p = json.loads((tmp_path / "plant.json").read_text())
+    assert a["guard_events"] == 2 and a["policy_version"] == 2 and a["policy_swaps"] == 2
+    assert p["safe_mode_frames"] == 0 and p["cmd_frames"] == frames
+    log_text = actor.output()
+    assert log_text.count("divergence guard at frame") == 2 and "observation power" in log_text
+    assert "policy version 1 stays out of the loop until a newer one arrives" in log_text
+
+
+def test_sigterm_stops_each_service_cleanly_with_its_files_complete(services, client_bus, loop_name, plant_endpoint, tmp_path):
+    """SIGTERM to the learner, then the actor, then the plant, each while the loop runs: each exits 0
+    and leaves its files whole: the learner's checkpoint (loadable, at its last version), every
+    summary, the plant's telemetry (every dataset one row per frame) and each service's rerun
+    recording, with one row per frame (per training cycle) up to the signal."""
+    from po4ao.learner import checkpoint as ckpt_mod
+
+    common = [*TINY, "--loop", loop_name]
+    out = {name: tmp_path / f"{name}.json" for name in ("plant", "actor", "learner")}
+    rrd = {name: tmp_path / f"{name}.rrd" for name in out}
+    ckpt = tmp_path / "learner.ckpt"
+    plant = services("plant", ["po4ao-plant", *common, "--listen", plant_endpoint, "--set", "plant.paced=true",
+                               "--telemetry", str(tmp_path / "t.h5"), "--summary-json", str(out["plant"]),
+                               "--rerun", "save", str(rrd["plant"])])
+    learner = services("learner", ["po4ao-learner", *common, "--connect", plant_endpoint, "--device", "cpu",
+                                   "--checkpoint", str(ckpt), "--checkpoint-every", "600",
+                                   "--summary-json", str(out["learner"]), "--rerun", "save", str(rrd["learner"])])
+    actor = services("actor", ["po4ao-actor", *common, "--connect", plant_endpoint, "--wait-learner", "60",
+                               "--summary-json", str(out["actor"]), "--rerun", "save", str(rrd["actor"])])
+    bus = client_bus("client")
+    k = Keys(loop_name)
+    assert _wait_status(bus, k, "learner", lambda s: s.counters.get("policy_version", 0) >= 2, 180) is not None
+    assert learner.stop(timeout=60) == 0, learner.output()[-3000:]
+    f0 = _wait_status(bus, k, "plant", lambda s: True, 10).counters["frames"]
+    st = _wait_status(bus, k, "plant", lambda s: s.counters["frames"] > f0 + 400, 30)
+    assert st is not None and st.state == "running"  # the actor goes on without its learner
+    assert actor.stop() == 0, actor.output()[-3000:]
+    assert _wait_status(bus, k, "plant", lambda s: s.state == "safe_mode", 30) is not None
+    assert plant.stop() == 0, plant.output()[-3000:]
+
+    s = {name: json.loads(p.read_text()) for name, p in out.items()}
+    # the learner: its final checkpoint (saved on SIGTERM, the periodic one is 10 min away) holds its last version
+    state, meta = ckpt_mod.load(ckpt)
+    assert meta["version"] == s["learner"]["policy_version"] >= 2 and s["learner"]["checkpoints"] == 1
+    # the plant: every frame in every dataset, up to the signal
+    n = s["plant"]["frames"]
+    with h5py.File(tmp_path / "t.h5") as f:
+        lengths = {name: len(d) for name, d in f["plant"].items() if isinstance(d, h5py.Dataset) and d.ndim and name != "calibration"}
+        assert f["plant/safe_mode"][()].sum() == s["plant"]["safe_mode_frames"] > 0
+    assert n > 0 and lengths["command"] == n and sum(1 for v in lengths.values() if v == n) >= 5, lengths
+    # the rerun recordings: flushed to the last frame (cycle) on SIGTERM
+    rows = {name: entity_rows(p) for name, p in rrd.items()}
+    assert rows["plant"]["/plant/residual_nm"] == n
+    assert rows["actor"]["/actor/latency_us"] == s["actor"]["frames"] > 0
+    assert rows["learner"]["/learner/dynamics_loss"] == s["learner"]["cycles"] > 0

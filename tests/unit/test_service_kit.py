@@ -77,6 +77,25 @@ def test_seq_tracker_gaps_restarts_duplicates():
     assert (t.gaps, t.gap_events, t.restarts, t.duplicates) == (2, 1, 2, 1)
 
 
+def test_seq_tracker_follows_missing_numbers_until_recovered_late_or_given_up():
+    t = SeqTracker()
+    t.check(0, "a", now=0.0)
+    assert t.check(3, "a", now=1.0) == ("gap", 2) and t.missing == {1: 1.0, 2: 1.0}
+    assert t.check(2, "a", now=1.5) == ("late", 0)  # out of order after all: not a restart
+    assert t.take_recovered(1) and not t.take_recovered(1)  # fetched once; a second copy is not new
+    assert t.check(1, "a") == ("duplicate", 0)  # the live copy of a recovered chunk
+    assert t.missing == {} and (t.recovered, t.late, t.gaps) == (1, 1, 2)
+    # the publisher says it sent seqs 0..6: 4, 5, 6 never came (a loss after the newest chunk)
+    assert t.note_sent(7, "b", now=2.0) == 0  # another publisher's report says nothing of this one
+    assert t.note_sent(4, "a", now=2.0) == 0  # nothing after 3 yet
+    assert t.note_sent(7, "a", now=2.0) == 3 and sorted(t.missing) == [4, 5, 6] and t.last == 6
+    assert t.check(5, "a") == ("late", 0)
+    assert t.give_up(older_than=1.0) == [] and sorted(t.give_up(older_than=3.0)) == [4, 6]
+    assert t.check(7, "a") == ("ok", 0) and (t.abandoned, t.gaps, t.gap_events) == (2, 5, 2)
+    t.check(10, "a", now=4.0)  # 8, 9 missing, then the publisher restarts: they cannot be asked for
+    assert t.check(0, "c") == ("restart", 0) and t.missing == {} and t.abandoned == 4
+
+
 def test_rejections_count_by_reason():
     r = Rejections("Obs")
     r.add("shape", "x")
@@ -240,17 +259,66 @@ def test_actor_po4ao_swaps_weights_at_episode_boundaries_and_ships_replay():
             c = plant.cmd()
             versions.append((c.policy_version, c.controller))
         thread.join(10)
+        chunks = [m.decode(x.payload, m.ReplayChunk, loop=LOOP, n_act=n) for x in replay.drain()]
+        # a learner that missed a chunk asks this actor session for it again, by seq
+        resend = k.replay_resend(bus.zid)
+        again = [m.decode(p, m.ReplayChunk, loop=LOOP, n_act=n) for p in learner.get(resend, payload=b"2")]
+        assert [(c.seq, c.episode) for c in again] == [(2, 2)] and np.array_equal(again[0].obs, chunks[2].obs)
+        assert learner.get(resend, payload=b"99") == [] and learner.get(resend, payload=b"-1; drop") == []
+        assert learner.get(resend) == []
+        c = svc.counters()
+        assert (c["replay_resent"], c["replay_resend_misses"], c["rejected_resend"]) == (1, 1, 2)
     s = out["summary"]
     # episode 0 warm-up, episode 1 policy phase without weights (integrator), episode 2 policy 1
     assert versions[:20] == [(0, "integrator")] * 20
     assert versions[20:] == [(1, "po4ao")] * 20
     assert s["policy_version"] == 1 and s["policy_swaps"] == 1 and s["weights_offered"] == 1 and s["weights_refused"] == 1
-    chunks = [m.decode(x.payload, m.ReplayChunk, loop=LOOP, n_act=n) for x in replay.drain()]
     assert [c.seq for c in chunks] == [0, 1, 2, 3] and [c.episode for c in chunks] == [0, 1, 2, 3]
     assert [c.warmup for c in chunks] == [True, False, False, False]
     assert [c.policy_version for c in chunks] == [0, 0, 1, 1]
     assert [c.first_frame for c in chunks] == [0, 10, 20, 30] and all(c.obs.shape == (10, n) for c in chunks)
     learner.close()
+
+
+def test_learner_recovers_chunks_lost_on_the_way_from_the_actors_resend_queryable():
+    """Seq 2 never arrives (a gap), seq 4 neither, and it was the newest (only the actor's status
+    shows it): both are fetched from the actor's resend queryable; seq 5, never kept, is given up."""
+    from po4ao.learner import service as learner_mod
+
+    net = FakeNetwork()
+    cal = _calibration()
+    plant = _Plant(net, cal)
+    n = plant.n_act
+    k = Keys(LOOP)
+    actor = FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP))
+    replay_pub = actor.publisher(k.replay, kind="reliable")
+    status_pub = actor.publisher(k.status("actor"), kind="reliable")
+
+    def chunk(seq: int) -> bytes:
+        return m.encode(m.ReplayChunk(loop=LOOP, seq=seq, episode=seq, first_frame=10 * seq, obs=np.full((10, n), seq, np.float32),
+                                      actions=np.zeros((10, n), np.float32), warmup=True, policy_version=0))
+
+    asked: list[bytes] = []
+    actor.queryable(k.replay_resend(actor.zid), lambda q: (asked.append(q), chunk(int(q)) if int(q) in (2, 4) else None)[1])
+    trainer = _StubTrainer(need=99)  # never trains: this is about the replay
+    with FakeBus(net, role="learner", cfg=BusConfig(loop=LOOP)) as bus:
+        svc = LearnerService(_cfg(), bus, k, trainer_factory=lambda *a: trainer)
+        thread, out = _start(svc)
+        assert actor.wait_alive(k.alive("learner"), timeout_s=10)
+        for seq in (0, 1, 3):
+            replay_pub.put(chunk(seq))
+        status_pub.put(m.encode(m.Status(loop=LOOP, service="actor", state="warmup", counters={"replay_chunks": 6}, message="")))
+        _until(lambda: svc.seq.recovered == 2 and svc.seq.abandoned == 0 and svc.seq.missing.keys() == {5}, 15)
+        replay_pub.put(chunk(4))  # the live copy of a recovered chunk, late: a duplicate
+        _until(lambda: svc.rejected.by_reason["duplicate"] == 1)
+        svc.seq.missing[5] = time.monotonic() - learner_mod.RECOVER_GIVE_UP_S - 1  # as if asked for in vain that long
+        _until(lambda: svc.seq.abandoned == 1, 5)
+        svc.stop.set()
+        thread.join(20)
+    s = out["summary"]
+    assert (s["replay_chunks"], s["seq_gaps"], s["chunks_recovered"], s["chunks_abandoned"], s["chunks_missing"]) == (5, 3, 2, 1, 0)
+    assert trainer.warm == 5 and {b"2", b"4", b"5"} <= set(asked)
+    actor.close()
 
 
 class _StubTrainer:
