@@ -20,9 +20,11 @@ the runner's step time go into preallocated rings (`LatencyRing`); weights are d
 callback thread and handed to the runner between frames, after the command is out; replay chunks
 are encoded and published by a sender thread; status (~1 Hz) comes from its own thread.
 
-Every Obs is validated (schema, version, loop, actuator count, dtype, finite values); a bad one is
-counted by reason and logged (sparsely) and never reaches the controller; duplicate or
-out-of-order frames are skipped and counted.
+Every Obs is validated (schema, version, loop, actuator count, dtype, finite values) and must come
+from a session holding a plant token of the loop (`alive/plant/<zid>`; 'publisher' otherwise); a
+bad one is counted by reason and logged (sparsely) and never reaches the controller; duplicate or
+out-of-order frames of the plant's session are skipped and counted, however far back. Obs from
+another plant session than the last one mean the plant restarted: the actor follows the new one.
 """
 
 from __future__ import annotations
@@ -62,8 +64,8 @@ LATENCY_RING = 1 << 16
 """Frames the latency rings keep (the summary's percentiles are over these) [frames]."""
 PENDING_WEIGHTS = 8
 """Received PolicyWeights waiting for the frame loop to offer them; older ones beyond are dropped [-]."""
-RESTART_FRAMES = 100
-"""An Obs this many frames before the last one means the plant restarted (not a late duplicate)."""
+WAIT_PLANT_TOKEN_S = 10.0
+"""How long the actor waits for the plant's session token after its calibration came [s]."""
 RERUN_COLUMNS = ("latency_us", "step_us", "policy_version", "po4ao_in_loop", "warmup")
 """Per-frame values the actor buffers for rerun (sent as columns between episodes, plus jitter_us)."""
 REPLAY_KEEP = 32
@@ -162,6 +164,9 @@ class ActorService:
         self.weights_received = 0
         self.weights_offered = 0
         self.plant_restarts = 0
+        self._plant_zids: set[str] = set()
+        """Zenoh sessions holding a plant token of this loop: the only publishers whose Obs are answered."""
+        self._plant_token = threading.Event()
         self.weights_refused = 0
         self.weights_superseded = 0
         self.weights_from_query = 0
@@ -183,6 +188,16 @@ class ActorService:
         self.rerun = recorder or Recorder("actor", None)
         self._rr = ColumnBuffer(RERUN_COLUMNS, min(max(int(cfg.po4ao.episode_frames), 1), RERUN_MAX_FRAMES))
         self._rr_q: queue.Queue = queue.Queue()
+
+    def _on_plant(self, key: str, alive: bool) -> None:
+        zid = self.keys.token_zid("plant", key)
+        if zid is None:
+            return  # the plant's plain token (for watchers): it names no session
+        if alive:
+            self._plant_zids.add(zid)
+            self._plant_token.set()
+        else:
+            self._plant_zids.discard(zid)
 
     # -- weights (bus callback thread: decode here, off the per-frame path) ----------------------
     def _on_weights(self, sample) -> None:
@@ -376,6 +391,10 @@ class ActorService:
                 else:
                     log.warning("no learner after %.0f s: starting anyway (its warm-up data will be missed "
                                 "until it subscribes)", self.wait_learner_s)
+            bus.watch_liveliness(k.alive_any("plant"), self._on_plant)
+            if not self._plant_token.wait(WAIT_PLANT_TOKEN_S):
+                log.error("no plant session token (%s) after %.0f s: every Obs will be refused ('publisher'); "
+                          "is the plant older than this actor?", k.alive_any("plant"), WAIT_PLANT_TOKEN_S)
             obs_sub = bus.subscribe(k.obs, kind="latest", size=4)
             cmd_pub = bus.publisher(k.cmd, kind="latest")
             # ready to answer: the plant may start frame 0; the token names this session, the only
@@ -425,6 +444,8 @@ class ActorService:
         cmd_buf = np.zeros(n_act, np.float32)
         last_good = np.zeros(n_act, np.float32)
         last_frame = -1
+        plant = None  # the plant session answered so far
+        plant_zids = self._plant_zids
         last_version = runner.policy_version
         guard_events = runner.guard_events
         seq = 0
@@ -453,10 +474,15 @@ class ActorService:
                 self.rejected_obs.add(exc.reason, str(exc))
                 continue
             frame = obs.frame
-            if frame < last_frame - RESTART_FRAMES:
-                log.warning("plant frame %d after %d: the plant restarted, following it", frame, last_frame)
-                self.plant_restarts += 1
-                last_frame = frame - 1
+            if sample.source != plant:
+                if sample.source not in plant_zids:
+                    self.rejected_obs.add("publisher", f"Obs from session {sample.source}, which holds no plant token of loop {loop_name}")
+                    continue
+                if plant is not None:
+                    log.warning("Obs from a new plant session (%s, frame %d; the last was %s, frame %d): the plant "
+                                "restarted, following it", sample.source, frame, plant, last_frame)
+                    self.plant_restarts += 1
+                plant, last_frame = sample.source, frame - 1
             if frame <= last_frame:
                 self.stale_obs += 1  # duplicate or out of order: never answered twice
                 continue

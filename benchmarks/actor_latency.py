@@ -18,6 +18,11 @@ optimised variants run interleaved, frame by frame, so that they share the machi
   per frame (the service adds decode + encode + publish, ~50-100 us, see its status). Naive: the
   controller's reference path (`set_fast(False)`); optimised: the fast path, with
   `runner.prepare_next()` called after each step (untimed here: it is the `prepare_next` column).
+- `layer 2 GEMM`: the layer-2 product alone, (F x 9F) @ (9F x n^2) on preallocated tensors, timed
+  interleaved too, with its GFLOP/s: the floor of any exact float32 path on this core (layer 2 is
+  the one layer on the critical path that no between-frames work can shrink);
+- `--compile`: the naive forward pass also as TorchScript (traced, frozen) and through
+  `torch.compile` (inductor), timed interleaved with the others (compiling takes a minute);
 - `--winograd`: one more row per configuration with the optional NNPACK Winograd layer 2 (not the
   same function to float32 rounding: ~1e-5 relative; off by default in the actor).
 
@@ -57,7 +62,7 @@ def percentiles(ns: np.ndarray) -> tuple[float, float, float]:
 
 
 def measure(history: int, filters: int, frames: int, rng: np.random.Generator,
-            winograd: bool = False) -> dict[str, tuple[float, float, float]]:
+            winograd: bool = False, compiled: bool = False) -> dict[str, tuple[float, float, float]]:
     mask = DMGeometry(N_ACROSS, N_VALID).mask
     q, _ = np.linalg.qr(rng.standard_normal((N_VALID, N_VALID - 1)))
     basis = q.astype(np.float32)
@@ -72,15 +77,33 @@ def measure(history: int, filters: int, frames: int, rng: np.random.Generator,
     tensors = policy_tensors(policy)
     obs = (0.01 * rng.standard_normal((frames + 300, N_VALID))).astype(np.float32)
     clock = time.perf_counter_ns
-    names = ("forward", "act", "prepare_next", "runner_naive", "runner_fast")
+    names = ("forward", "act", "prepare_next", "runner_naive", "runner_fast", "gemm2", "traced", "compiled")
     t = {name: np.empty(frames, np.int64) for name in names}
 
     # forward pass alone vs the fast critical path (o_t pushed, history part prepared)
     state = torch.randn(1, 2 * history, N_ACROSS, N_ACROSS)
     fast = FastPolicy(arch, policy, winograd=winograd)
+    w2 = torch.randn(filters, 9 * filters)
+    cols2 = torch.randn(9 * filters, N_ACROSS * N_ACROSS)
+    z2 = torch.empty(filters, N_ACROSS * N_ACROSS)
+    variants = {}
+    if compiled:
+        with torch.inference_mode():
+            variants["traced"] = torch.jit.freeze(torch.jit.trace(policy, state))
+        variants["compiled"] = torch.compile(policy)
     with torch.inference_mode():
         for i in range(300 + frames):
             o = obs[i]
+            for name, fn in variants.items():
+                t0 = clock()
+                fn(state)
+                if i >= 300:
+                    t[name][i - 300] = clock() - t0
+            t0 = clock()
+            torch.mm(w2, cols2, out=z2)
+            t1 = clock()
+            if i >= 300:
+                t["gemm2"][i - 300] = t1 - t0
             t0 = clock()
             policy(state)
             t1 = clock()
@@ -127,7 +150,7 @@ def measure(history: int, filters: int, frames: int, rng: np.random.Generator,
         if i >= 300:
             t["runner_naive"][i - 300] = t1 - t0
             t["runner_fast"][i - 300] = t3 - t2
-    return {name: percentiles(v) for name, v in t.items()}
+    return {name: percentiles(v) for name, v in t.items() if name in variants or name not in ("traced", "compiled")}
 
 
 def main() -> None:
@@ -137,6 +160,7 @@ def main() -> None:
     p.add_argument("--filters", type=int, nargs="+", default=[32, 64])
     p.add_argument("--cpu", type=int, default=None, help="core to pin to (default: the last available)")
     p.add_argument("--winograd", action="store_true", help="also time the optional NNPACK Winograd layer 2")
+    p.add_argument("--compile", action="store_true", help="also time the naive forward pass traced (TorchScript) and torch.compile'd")
     args = p.parse_args()
     cpu = args.cpu if args.cpu is not None else available_cpus()[-1]
     placed = place_actor(cpu)
@@ -146,18 +170,22 @@ def main() -> None:
           f"SCHED_FIFO {'on' if placed['realtime'] else 'off'}, {args.frames} frames per figure, "
           f"17x17 DM ({N_VALID} actuators, {N_CONTROLLED} modes)")
     print()
+    extra = " forward TorchScript p50 / p99 [us] | forward torch.compile p50 / p99 [us] |" if args.compile else ""
     print("| history k | filters F | layer 2 | forward naive p50 / p99 / max [us] | act (fast) p50 / p99 / max [us] "
           "| prepare_next (between frames) p50 / p99 [us] | runner.step naive p50 / p99 / max [us] "
-          "| runner.step fast p50 / p99 / max [us] | runner speed-up (p50) |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "| runner.step fast p50 / p99 / max [us] | runner speed-up (p50) | layer-2 GEMM alone p50 [us] (GFLOP/s) |" + extra)
+    print("|---|---|---|---|---|---|---|---|---|---|" + ("---|---|" if args.compile else ""))
     fmt = lambda x: f"{x[0]:.0f} / {x[1]:.0f} / {x[2]:.0f}"  # noqa: E731
     for k in args.history:
         for f in args.filters:
             for wino in ((False, True) if args.winograd else (False,)):
-                r = measure(k, f, args.frames, rng, winograd=wino)
+                r = measure(k, f, args.frames, rng, winograd=wino, compiled=args.compile and not wino)
+                gflops = 2 * f * 9 * f * N_ACROSS**2 / (r["gemm2"][0] * 1e3)
+                more = "".join(f" {r[v][0]:.0f} / {r[v][1]:.0f} |" if v in r else " - |" for v in ("traced", "compiled")) if args.compile else ""
                 print(f"| {k} | {f} | {'Winograd (option)' if wino else 'GEMM (exact)'} | {fmt(r['forward'])} | {fmt(r['act'])} "
                       f"| {r['prepare_next'][0]:.0f} / {r['prepare_next'][1]:.0f} | {fmt(r['runner_naive'])} "
-                      f"| {fmt(r['runner_fast'])} | {r['runner_naive'][0] / r['runner_fast'][0]:.1f}x |", flush=True)
+                      f"| {fmt(r['runner_fast'])} | {r['runner_naive'][0] / r['runner_fast'][0]:.1f}x "
+                      f"| {r['gemm2'][0]:.0f} ({gflops:.0f}) |{more}", flush=True)
 
 
 if __name__ == "__main__":

@@ -119,6 +119,7 @@ class PlantService:
         bus.queryable(k.calibration, lambda _payload: calibration)
         bus.watch_liveliness(k.alive_any("actor"), self._on_actor)
         bus.liveliness_token(k.alive("plant"))
+        bus.liveliness_token(k.alive_token("plant", bus.zid))  # names this session: the actor takes Obs only from it
         log.info("plant up: loop %r, %s mode, scenario %s, %d actuators, %d controlled modes",
                  k.loop, self.cfg.plant.mode, self.cfg.name, self.n_act, self.system.calibration.n_controlled)
         self.loop.reset()

@@ -124,7 +124,7 @@ def test_ten_thousand_fuzzed_messages_reach_neither_the_dm_nor_the_replay(servic
 
     # the loop is over: the idle actor takes every observation it is sent, one by one
     before = _wait_status(bus, k, "actor", lambda st: True, 10)
-    # a stale frame: 50 frames back (an Obs more than RESTART_FRAMES back is, by design, a restarted plant)
+    # valid but stale, and from this test's session, which holds no plant token: refused as 'publisher'
     obs = encode(Obs(loop=loop_name, seq=0, t_ns=0, frame=frames - 50, obs=np.full(N_ACT, MARKER, np.float32),
                      residual_nm=1.0, safe_mode=False))
     _fuzz(bus.publisher(k.obs, kind="reliable"), [obs, *_mutations(obs, "obs", rng)], PER_KEY, rng, 0.002)
@@ -142,7 +142,7 @@ def test_ten_thousand_fuzzed_messages_reach_neither_the_dm_nor_the_replay(servic
     assert a["rejected_weights"] + a["weights_refused"] + a["weights_superseded"] == PER_KEY
     skipped_before = int(before.counters.get("skipped_obs", 0)) if before else 0
     assert a["rejected_obs"] + a["stale_obs"] + a["skipped_obs"] - skipped_before == PER_KEY
-    assert a["stale_obs"] > 0 and a["frames"] == frames  # the valid-but-stale ones were never answered
+    assert a["rejected_obs_publisher"] > 0 and a["frames"] == frames  # the valid ones were never answered
     # nothing reached the DM
     with h5py.File(tmp_path / "t.h5") as f:
         applied = f["plant/command"][()]

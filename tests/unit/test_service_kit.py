@@ -159,6 +159,7 @@ class _Plant:
         self.k = Keys(LOOP)
         payload = m.encode(cal)
         self.bus.queryable(self.k.calibration, lambda _p: payload)
+        self.bus.liveliness_token(self.k.alive_token("plant", self.bus.zid))  # the actor answers this session only
         self.obs_pub = self.bus.publisher(self.k.obs, kind="latest")
         self.cmds = self.bus.subscribe(self.k.cmd, kind="fifo")
         self.n_act = int(cal.mask.sum())
@@ -218,11 +219,43 @@ def test_actor_integrator_answers_every_frame_and_rejects_bad_obs():
             if f == 7:
                 plant.obs(7, o)  # duplicate frame: skipped, never answered twice
                 _until(lambda: svc.stale_obs == 1)
+            if f == 9:
+                plant.obs(0, o)  # far back, from the same plant session: stale too, not a restart
+                _until(lambda: svc.stale_obs == 2)
         thread.join(10)
     s = out["summary"]
     assert s["frames"] == 30 and s["rejected_obs"] == 2 and s["rejected_obs_shape"] == 1 and s["rejected_obs_msgpack"] == 1
-    assert s["stale_obs"] == 1 and plant.cmds.try_recv() is None
+    assert s["stale_obs"] == 2 and s["plant_restarts"] == 0 and plant.cmds.try_recv() is None
     assert s["latency_us_p50"] > 0 and s["replay_chunks"] == 0
+
+
+def test_actor_answers_only_plant_sessions_and_follows_a_restarted_plant():
+    """Obs from a session without a plant token are refused ('publisher'); Obs from a new plant
+    session (a restarted plant, frames from 0 again) are followed: answered, counted as a restart."""
+    from po4ao.actor.service import ActorService
+
+    net = FakeNetwork()
+    cal = _calibration()
+    plant = _Plant(net, cal)
+    n = plant.n_act
+    o = np.full(n, 1e-3, np.float32)
+    with FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP)) as bus, FakeBus(net, role="client") as stranger:
+        svc = ActorService(_cfg(), bus, Keys(LOOP), controller="integrator", frames=8)
+        thread, out = _start(svc)
+        assert plant.bus.wait_alive(plant.k.alive_any("actor"), timeout_s=10)
+        for f in range(4):
+            plant.obs(f, o)
+            assert plant.cmd().frame == f
+        stranger.publisher(plant.k.obs, kind="latest").put(m.encode(m.Obs(loop=LOOP, frame=4, obs=o, residual_nm=1.0, safe_mode=False)))
+        _until(lambda: svc.rejected_obs.by_reason["publisher"] == 1)
+        plant.bus.close()  # the plant stops; a new one starts from frame 0
+        plant2 = _Plant(net, cal)
+        for f in range(4):
+            plant2.obs(f, o)
+            assert plant2.cmd().frame == f
+        thread.join(10)
+    s = out["summary"]
+    assert s["frames"] == 8 and s["plant_restarts"] == 1 and s["rejected_obs"] == 1 and s["stale_obs"] == 0
 
 
 def test_actor_po4ao_swaps_weights_at_episode_boundaries_and_ships_replay():

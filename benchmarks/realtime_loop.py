@@ -1,0 +1,154 @@
+"""The realtime loop at 1 kHz with the learner training beside it (issue 7).
+
+    .venv/bin/python benchmarks/realtime_loop.py [--hz 1000] [--seconds 60] [--configs 16x32 64x64] [--out DIR]
+
+For each policy size (history x filters), one fresh set of processes on the `--scenario` (PAPYRUS's
+17x17 DM by default) with `loop.loop_hz = --hz` and the plant in realtime mode (it ticks on the
+wall clock; a command that misses its tick is a dropped frame, the last one held):
+- po4ao-actor alone on the first core, SCHED_FIFO (its own placement, `--cpu`);
+- po4ao-plant on the second core under `chrt -f` (it stands for the WFS camera and the DM, which
+  are hardware on a telescope: its ticks must keep time whatever else runs there);
+- po4ao-learner on the second core too at normal priority (a third core when there is one),
+  training throughout on the episodes the actor streams, publishing a version per cycle.
+Warm-up is shortened (`--warmup-episodes`, `--pretrain-cycles`) so that the policy reaches the loop
+sooner; it does not change what the actor computes per frame. The measurement window opens
+`--lead-s` after the actor first reports the policy in the loop and lasts `--seconds`; then SIGTERM
+stops everything. Reported, per size:
+- dropped frames in the window (plant counters at its start and end, read from the same Status);
+- end-to-end latency, obs published -> command taken by the plant, p50 / p99 / max over the plant's
+  newest 65 536 frames (its latency ring, inside the window plus the lead);
+- the actor's own per-frame compute (`step_us`) and obs-received -> cmd-published latency
+  (`latency_us`) from its summary, and guard events in the window (a guarded episode runs the
+  integrator, so the policy did not answer those frames);
+- learner cycles and policy versions published during the run.
+Prints a markdown table for docs/benchmarks.md and writes realtime.json into the output folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import shutil
+import sys
+import threading
+import time
+from pathlib import Path
+
+from machine import cpu_name
+
+from po4ao.common import config
+from po4ao.compose.children import Children
+from po4ao.compose.launch import Watch, new_loop_name, plant_endpoint, service_argv
+
+
+def fifo_permitted() -> bool:
+    """Whether this process may use SCHED_FIFO (tried on itself, then undone)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        return True
+    except (PermissionError, AttributeError):
+        return False
+
+
+def wait_for(pred, timeout_s: float, children: Children, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        children.check(what)
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{what}: not reached in {timeout_s:.0f} s")
+        time.sleep(0.2)
+
+
+def one_size(args, history: int, filters: int, out: Path) -> dict:
+    sets = [f"loop.loop_hz={args.hz}", "plant.mode=realtime", f"po4ao.history={history}", f"po4ao.filters={filters}",
+            f"po4ao.warmup_episodes={args.warmup_episodes}", f"po4ao.pretrain_cycles={args.pretrain_cycles}"]
+    cfg = config.load(args.scenario, sets)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_path = out / "config.toml"
+    cfg_path.write_text(config.to_toml(cfg))
+    cpus = sorted(os.sched_getaffinity(0))
+    actor_cpu, plant_cpu = cpus[0], cpus[min(1, len(cpus) - 1)]
+    learner_cpu = cpus[2] if len(cpus) >= 3 else plant_cpu
+    rt = ["chrt", "-f", "20"] if fifo_permitted() and shutil.which("chrt") else []
+    loop, ep = new_loop_name("rt"), plant_endpoint()
+    with Children() as children, Watch(loop, [ep]) as watch:
+        plant_argv = service_argv("plant", cfg_path, loop, ep, [], extra=["--no-progress", "--summary-json", str(out / "plant.json")])
+        children.start("plant", [*rt, *plant_argv], out / "plant.log", cpu=plant_cpu)
+        children.start("learner", service_argv("learner", cfg_path, loop, None, [ep], extra=[
+            "--device", "cpu", "--cpu", str(learner_cpu), "--summary-json", str(out / "learner.json")]), out / "learner.log")
+        children.start("actor", service_argv("actor", cfg_path, loop, None, [ep], extra=[
+            "--cpu", str(actor_cpu), "--wait-learner", "120", "--summary-json", str(out / "actor.json")]), out / "actor.log")
+        watch.wait_alive(("plant", "actor", "learner"), children, threading.Event(), 180)
+
+        def policy_in_loop() -> bool:
+            st = watch.latest("actor")
+            return st is not None and "po4ao in the loop" in st.message and st.counters.get("policy_version", 0) >= 1
+
+        t_start = time.monotonic()
+        wait_for(policy_in_loop, args.max_settle_s, children, f"{history}x{filters}: the first policy in the loop")
+        settle_s = time.monotonic() - t_start
+        print(f"{history}x{filters}: policy in the loop after {settle_s:.0f} s; window opens in {args.lead_s:.0f} s",
+              file=sys.stderr, flush=True)
+        time.sleep(args.lead_s)
+        start = (watch.latest("plant"), watch.latest("actor"))
+        time.sleep(args.seconds)
+        end = (watch.latest("plant"), watch.latest("actor"))
+        exits = children.stop_all(timeout=60)
+    plant, actor, learner = (json.loads((out / f"{s}.json").read_text()) for s in ("plant", "actor", "learner"))
+    frames = end[0].counters["frames"] - start[0].counters["frames"]
+    dropped = end[0].counters["dropped_frames"] - start[0].counters["dropped_frames"]
+    return {
+        "history": history, "filters": filters, "hz": args.hz, "window_s": args.seconds, "settle_s": settle_s,
+        "cpus": {"actor": actor_cpu, "plant": plant_cpu, "learner": learner_cpu}, "plant_fifo": bool(rt),
+        "actor_fifo": actor.get("realtime_priority"), "exits": exits,
+        "window_frames": frames, "window_dropped": dropped, "dropped_pct": 100.0 * dropped / frames if frames else float("nan"),
+        "window_guard_events": end[1].counters.get("guard_events", 0) - start[1].counters.get("guard_events", 0),
+        "window_safe_mode_frames": end[0].counters["safe_mode_frames"] - start[0].counters["safe_mode_frames"],
+        "e2e_latency_us": {q: plant.get(f"latency_us_{q}") for q in ("p50", "p99", "max")},
+        "actor_step_us": {q: actor.get(f"step_us_{q}") for q in ("p50", "p99", "max")},
+        "actor_latency_us": {q: actor.get(f"latency_us_{q}") for q in ("p50", "p99", "max")},
+        "actor_late_frames": actor.get("late_frames"), "actor_skipped_obs": actor.get("skipped_obs"),
+        "learner_cycles": learner.get("cycles"), "policy_versions": learner.get("versions_published"),
+        "learner_cycle_s_mean": learner.get("cycle_s_mean"),
+    }
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--hz", type=float, default=1000.0, help="loop rate [Hz] (default 1000)")
+    p.add_argument("--seconds", type=float, default=60.0, help="measurement window [s] (default 60)")
+    p.add_argument("--configs", nargs="+", default=["16x32", "64x64"], help="policy sizes, history x filters")
+    p.add_argument("--scenario", default="nominal")
+    p.add_argument("--warmup-episodes", type=int, default=3)
+    p.add_argument("--pretrain-cycles", type=int, default=1)
+    p.add_argument("--lead-s", type=float, default=6.0, help="wait after the policy enters the loop before the window [s]")
+    p.add_argument("--max-settle-s", type=float, default=400.0, help="give up when no policy reaches the loop by then [s]")
+    p.add_argument("--out", type=Path, default=Path("runs") / f"realtime-{time.strftime('%Y%m%d-%H%M%S')}")
+    args = p.parse_args()
+    out = args.out.resolve()
+    rows = []
+    for c in args.configs:
+        k, f = (int(x) for x in c.lower().split("x"))
+        rows.append(one_size(args, k, f, out / c))
+    result = {"date": str(datetime.date.today()), "machine": cpu_name(), "python": platform.python_version(),
+              "scenario": args.scenario, "command": " ".join(sys.argv), "rows": rows}
+    (out / "realtime.json").write_text(json.dumps(result, indent=2) + "\n")
+    print(f"{result['date']}, {result['machine']}, Python {result['python']}, scenario {args.scenario}, "
+          f"{args.hz:.0f} Hz, {args.seconds:.0f} s window\n")
+    print("| history | filters | dropped in window | end-to-end p50 / p99 / max [us] | actor step p50 / p99 / max [us] "
+          "| actor obs->cmd p50 / p99 [us] | guard events | learner cycles (mean s) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        e, s, a = r["e2e_latency_us"], r["actor_step_us"], r["actor_latency_us"]
+        print(f"| {r['history']} | {r['filters']} | {r['window_dropped']} / {r['window_frames']} ({r['dropped_pct']:.3f} %) "
+              f"| {e['p50']:.0f} / {e['p99']:.0f} / {e['max']:.0f} | {s['p50']:.0f} / {s['p99']:.0f} / {s['max']:.0f} "
+              f"| {a['p50']:.0f} / {a['p99']:.0f} | {r['window_guard_events']} | {r['learner_cycles']} ({r['learner_cycle_s_mean'] or 0:.1f}) |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
