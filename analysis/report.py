@@ -165,9 +165,14 @@ def _markdown(s: dict[str, Any], first: Telemetry, meta: Mapping[str, Any], capt
                      f"{_fmt(s['gap_closed_vs_best'], '.1f', 100)} % of its gap to the oracle.")
     lat = [(k, m) for k, m in per.items() if "latency_us_p50" in m or "dropped_frames" in m]
     if lat:
-        lines += ["", "| method | latency p50 [us] | latency p99 [us] | dropped frames |", "| --- | ---: | ---: | ---: |"]
+        lines += ["", "Loop timing as the plant measured it (obs published -> command taken), over the whole run "
+                  "and over the evaluation window:", "",
+                  "| method | latency p50 [us] | latency p99 [us] | dropped frames | window p50 / p99 / max [us] "
+                  "| window dropped / frames |", "| --- | ---: | ---: | ---: | ---: | ---: |"]
         lines += [f"| {k} | {_fmt(m.get('latency_us_p50'), '.0f')} | {_fmt(m.get('latency_us_p99'), '.0f')} | "
-                  f"{m.get('dropped_frames', '-')} |" for k, m in lat]
+                  f"{m.get('dropped_frames', '-')} | {_fmt(m.get('window_latency_us_p50'), '.0f')} / "
+                  f"{_fmt(m.get('window_latency_us_p99'), '.0f')} / {_fmt(m.get('window_latency_us_max'), '.0f')} | "
+                  f"{m.get('window_dropped_frames', '-')} / {m.get('window_frames', '-')} |" for k, m in lat]
     law = s.get("control_law") or {}
     if law:
         c0 = next(iter(law.values()))

@@ -26,7 +26,9 @@ log = logging.getLogger("po4ao.analysis")
 
 _SERIES = ("frame", "residual_nm", "open_loop_nm", "oracle_nm", "strehl", "n_saturated", "safe_mode", "policy_version")
 PASSTHROUGH_KEYS = ("latency_us_p50", "latency_us_p99", "latency_us_max", "dropped_frames", "stale_cmds",
-                    "rejected_cmds", "cmd_frames", "frames_per_s", "saturation_fraction", "mode")
+                    "rejected_cmds", "cmd_frames", "frames_per_s", "saturation_fraction", "mode",
+                    "window_frames", "window_dropped_frames", "window_policy_frames",
+                    "window_latency_us_p50", "window_latency_us_p99", "window_latency_us_max")
 """Keys of the plant's summary copied as they are into a controller's metrics (when present)."""
 
 

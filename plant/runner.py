@@ -56,6 +56,8 @@ class PlantLoop:
         self._n = 0
         self.safe_mode_frames = 0
         self.current: Frame | None = None
+        self._next: Frame | None = None
+        self._products: tuple | None = None
         self._t0 = time.perf_counter()
         if telemetry is not None:
             self._declare_telemetry(telemetry)
@@ -99,19 +101,44 @@ class PlantLoop:
         assert self.current is not None
         return self.integrator.step(self.current.obs)
 
+    def prefetch(self) -> bool:
+        """Measure the next frame now, before the current frame's command is known (loop delay >= 2
+        frames: the next frame does not depend on it); `advance` then only records and queues. The
+        frames are the same as without. False when the delay does not allow it."""
+        if self._next is not None:
+            return True
+        if self.system.delay < 2:
+            return False
+        self._products = self._frame_products(self.current)  # taken before the system moves on
+        if self.n_recorded + 1 == self.stats_from:
+            self.system.science.reset()  # the long exposure covers the statistics window only
+        self._next = self.system.step_ahead()
+        return True
+
     def advance(self, command: np.ndarray, safe_mode: bool = False, policy_version: int = 0) -> Frame:
         """Record the current frame with the command v_t that answers it (made by `policy_version`,
-        0 for an integrator), then step to the next frame."""
+        0 for an integrator), then step to the next frame (or take the prefetched one)."""
         f = self.current
         assert f is not None
         # Safe mode continues from the last applied command, whoever computed it.
         if not safe_mode:
             self.integrator.reset(command)
         self._record(f, command, safe_mode, policy_version)
+        if self._next is not None:
+            self.system.queue(command)
+            self.current, self._next = self._next, None
+            return self.current
         if self.n_recorded == self.stats_from:
             self.system.science.reset()  # the long exposure covers the statistics window only
         self.current = self.system.step(command)
         return self.current
+
+    def _frame_products(self, f: Frame) -> tuple | None:
+        """What the telemetry keeps of frame f from the system's state: its modal residual and PSF cut-out."""
+        if self.telemetry is None:
+            return None
+        s = self.system
+        return s.modal_coefficients(s.last_residual), (s.science.cut(f.psf) if f.psf is not None else None)
 
     def _record(self, f: Frame, command: np.ndarray, safe_mode: bool, policy_version: int) -> None:
         row = {"residual_nm": f.residual_nm, "open_loop_nm": f.open_loop_nm, "oracle_nm": f.oracle_nm,
@@ -134,9 +161,11 @@ class PlantLoop:
             tm = self._tm
             for k, v in {**row, "frame": f.frame, "obs": f.obs, "command": command}.items():
                 tm[k].append(v)
-            tm["residual_modes_nm"].append(self.system.modal_coefficients(self.system.last_residual))
-            if f.psf is not None:
-                tm["psf"].append(self.system.science.cut(f.psf))
+            products, self._products = self._products or self._frame_products(f), None
+            modes, psf = products
+            tm["residual_modes_nm"].append(modes)
+            if psf is not None:
+                tm["psf"].append(psf)
                 tm["psf_frame"].append(f.frame)
 
     def series(self, name: str) -> np.ndarray:

@@ -246,9 +246,15 @@ class PlantService:
         held_version = 0
         max_held = max(1, round(self.cfg.plant.cmd_timeout_s * self.cfg.loop.loop_hz))
         n_held = 0  # consecutive ticks on a held command: a stalled actor keeps its token alive
+        ahead = self.loop.system.delay >= 2
+        if ahead:
+            log.info("realtime: each next frame is measured while the actor computes (loop delay %d frames)",
+                     self.loop.system.delay)
         while not self._done():
             frame = self.loop.current.frame
             t_pub = self._publish_obs()
+            if ahead:  # the next frame does not depend on this command: simulate it meanwhile
+                self.loop.prefetch()
             deadline = next_tick + period
             cmd = self._take_cmd(frame, max(deadline - time.perf_counter(), 0.0))
             if cmd is not None:

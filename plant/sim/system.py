@@ -2,7 +2,10 @@
 
 Time moves only through `reset(seed)` and `step(command)`. Frame t: the turbulence is at t, the DM
 holds the command computed from frame t - d (d = loop delay), the WFS measures the residual and the
-reconstructor gives o_t. `step(v_t)` queues v_t and moves to frame t + 1.
+reconstructor gives o_t. `step(v_t)` queues v_t and moves to frame t + 1. With d >= 2, frame t + 1
+does not depend on v_t: `step_ahead()` measures it before v_t is known and `queue(v_t)` follows
+(the same frames, in the same order, as `step(v_t)`), so a realtime plant can compute while the
+controller does.
 """
 
 from __future__ import annotations
@@ -143,6 +146,22 @@ class AOSystem:
     def step(self, command: np.ndarray) -> Frame:
         """Queue v_t (full DM command, computed from frame t) and measure frame t + 1."""
         self._pending.append(np.asarray(command, dtype=float))
+        return self._advance()
+
+    def step_ahead(self) -> Frame:
+        """Measure frame t + 1 before v_t is known (delay >= 2: frame t + 1 applies v_(t+1-d));
+        `queue(v_t)` must come before the next step."""
+        if len(self._pending) != self.delay - 1 or self.delay < 2:
+            raise RuntimeError("step_ahead needs a delay of 2 frames or more, and queue(v_t) after each")
+        return self._advance()
+
+    def queue(self, command: np.ndarray) -> None:
+        """v_t after a `step_ahead()` (it takes effect d frames after frame t)."""
+        if len(self._pending) != self.delay - 2:
+            raise RuntimeError("queue(v_t) follows a step_ahead()")
+        self._pending.append(np.asarray(command, dtype=float))
+
+    def _advance(self) -> Frame:
         applied = self.dm.apply(self._pending.popleft())
         self.atmosphere.step()
         self.vibrations.step()

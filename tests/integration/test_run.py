@@ -93,8 +93,11 @@ def test_po4ao_run_writes_the_run_folder_and_its_numbers_are_the_telemetry(tmp_p
         for key in ("strehl_1450", "peak_intensity", "residual_nm_rms"):
             assert c[key] == pytest.approx(r[key], rel=1e-6), (lb, key)
         np.testing.assert_allclose(c["modal_variance"], r["modal_variance"], rtol=1e-6)
-        for key in ("latency_us_p50", "latency_us_p99", "dropped_frames"):
+        for key in ("latency_us_p50", "latency_us_p99", "dropped_frames", "window_latency_us_p99"):
             assert key in c, (lb, key)
+        # the timing window is the evaluation window: every frame of it answered in lockstep
+        assert c["window_frames"] == FRAMES - EVAL_FROM and c["window_dropped_frames"] == 0
+        assert c["window_latency_us_p50"] <= c["window_latency_us_p99"] <= c["window_latency_us_max"]
     # identical turbulence, and the gains each integrator really ran with
     assert got["integrator"]["oracle_nm_rms"] == pytest.approx(got["po4ao"]["oracle_nm_rms"], rel=1e-6)
     assert summary["oracle_nm_rms"] == pytest.approx(got["integrator"]["oracle_nm_rms"], rel=1e-6)

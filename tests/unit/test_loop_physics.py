@@ -79,3 +79,44 @@ def test_long_exposure_strehl_rises_with_gain_from_0_1_to_0_5(make_system):
         summary, _ = _closed_loop(s, 3000)
         strehls.append(summary["strehl_1450"])
     assert np.all(np.diff(strehls) > 0), strehls
+
+
+def test_measuring_the_next_frame_ahead_gives_the_same_run(tmp_path):
+    """With a 2-frame delay frame t + 1 does not depend on v_t: a realtime plant measures it while
+    the actor computes (`PlantLoop.prefetch`). The run is the same, frame for frame: observations,
+    figures, telemetry (modal residuals, PSF cut-outs) and the long exposure of the statistics window."""
+    import h5py
+
+    from po4ao.common.telemetry import TelemetryWriter
+
+    frames, stats_from = 120, 50
+    cfg = config.load("tiny", ["science.decimation=7"])
+    runs = []
+    for ahead in (False, True):
+        with TelemetryWriter(tmp_path / f"{ahead}.h5") as tw:
+            loop = PlantLoop(AOSystem(cfg), frames=frames, telemetry=tw, stats_from=stats_from)
+            loop.reset(3)
+            obs = []
+            for _ in range(frames):
+                if ahead:
+                    assert loop.prefetch()
+                cmd = loop.internal_command()  # from the current frame: the prefetched one is not seen yet
+                obs.append(loop.current.obs.copy())
+                loop.advance(cmd)
+            runs.append((np.array(obs), loop.summary(), loop.system.science.long_exposure()))
+    (o0, s0, le0), (o1, s1, le1) = runs
+    np.testing.assert_array_equal(o0, o1)
+    np.testing.assert_array_equal(le0, le1)
+    assert {k: v for k, v in s0.items() if k != "frames_per_s"} == {k: v for k, v in s1.items() if k != "frames_per_s"}
+    with h5py.File(tmp_path / "False.h5") as a, h5py.File(tmp_path / "True.h5") as b:
+        for name in ("obs", "command", "residual_nm", "residual_modes_nm", "psf", "psf_frame"):
+            np.testing.assert_array_equal(a[f"plant/{name}"][()], b[f"plant/{name}"][()], err_msg=name)
+        assert len(a["plant/psf"]) == len(range(0, frames, 7))
+
+
+def test_measuring_ahead_needs_a_delay_of_two_frames():
+    loop = PlantLoop(AOSystem(config.load("tiny", ["loop.delay_frames=1"])), frames=10)
+    loop.reset(1)
+    assert not loop.prefetch()
+    with pytest.raises(RuntimeError):
+        loop.system.step_ahead()
