@@ -6,18 +6,27 @@ actor's entry point to them.
 
 from __future__ import annotations
 
-from po4ao.common.affinity import AffinityError, available_cpus, pin_to_cpu, single_torch_thread, try_realtime_priority
+from po4ao.common.affinity import (AffinityError, available_cpus, lower_this_thread, pin_to_cpu, single_torch_thread,
+                                   try_realtime_priority)
 
-__all__ = ["AffinityError", "available_cpus", "pin_to_cpu", "try_realtime_priority", "place_actor"]
+__all__ = ["AffinityError", "available_cpus", "pin_to_cpu", "try_realtime_priority", "place_actor", "LOOP_PRIORITY",
+           "lower_this_thread"]
+
+LOOP_PRIORITY = 10
+"""SCHED_FIFO priority of the actor's loop thread; its Zenoh threads run one above (see `place_actor`)."""
 
 
 def place_actor(cpu: int | None, realtime: bool = True) -> dict:
     """Pin to `cpu` (None: no pinning), ask for SCHED_FIFO, set torch to one thread.
 
+    Called before the Zenoh session opens: the priority asked is LOOP_PRIORITY + 1, which Zenoh's
+    threads inherit; once the session is open the actor lowers its loop thread to LOOP_PRIORITY
+    (`lower_this_thread`), so that they preempt it.
+
     Returns what was obtained: {'cpus': [...], 'realtime': bool}. Raises AffinityError for a core
     that does not exist or is not available.
     """
     cpus = pin_to_cpu(cpu)
-    rt = try_realtime_priority() if realtime else False
+    rt = try_realtime_priority(LOOP_PRIORITY + 1) if realtime else False
     single_torch_thread()
     return {"cpus": cpus, "realtime": rt}

@@ -52,7 +52,7 @@ from po4ao.common.messages import Cmd, MessageError, Obs, PolicyWeights, ReplayC
 from po4ao.common.rerun_log import ColumnBuffer, Recorder, add_rerun_args, target_from_args
 from po4ao.common.servicekit import LatencyRing, Rejections, StatusPublisher, fetch_calibration
 
-from .pinning import place_actor
+from .pinning import LOOP_PRIORITY, lower_this_thread, place_actor
 
 log = logging.getLogger("po4ao.actor")
 
@@ -612,6 +612,7 @@ def main(argv: list[str] | None = None) -> int:
         from po4ao.common.bus import Bus
 
         with Bus(bus_cfg, role="actor") as bus, Recorder("actor", rerun_target) as recorder:
+            lower_this_thread(LOOP_PRIORITY)  # Zenoh's threads, started at +1, now preempt the loop
             service = ActorService(cfg, bus, Keys(bus_cfg.loop), controller=args.controller, frames=args.frames,
                                    wait_plant_s=args.wait_plant, wait_learner_s=args.wait_learner, stop=stop, placement=placement,
                                    recorder=recorder)

@@ -6,19 +6,21 @@ For each policy size (history x filters), one fresh set of processes on the `--s
 17x17 DM by default) with `loop.loop_hz = --hz` and the plant in realtime mode (it ticks on the
 wall clock; a command that misses its tick is a dropped frame, the last one held):
 - po4ao-actor alone on the first core, SCHED_FIFO (its own placement, `--cpu`);
-- po4ao-plant on the second core under `chrt -f` (it stands for the WFS camera and the DM, which
-  are hardware on a telescope: its ticks must keep time whatever else runs there);
+- po4ao-plant on the second core with `--rt-priority 20` (SCHED_FIFO 20 for its loop, 21 for its
+  Zenoh threads; it stands for the WFS camera and the DM, which are hardware on a telescope: its
+  ticks must keep time whatever else runs there);
 - po4ao-learner on the second core too at normal priority (a third core when there is one),
   training throughout on the episodes the actor streams, publishing a version per cycle.
 Warm-up is shortened (`--warmup-episodes`, `--pretrain-cycles`) so that the policy reaches the loop
-sooner; it does not change what the actor computes per frame. The measurement window opens
+sooner, and the divergence guard is off by default (`--guard-factor`) so that the policy answers
+every frame of the window: neither changes what the policy costs per frame, which is what is timed. The measurement window opens
 `--lead-s` after the actor first reports the policy in the loop and lasts `--seconds`; then SIGTERM
 stops everything. Reported, per size:
 - dropped frames in the window (plant counters at its start and end, read from the same Status);
 - end-to-end latency, obs published -> command taken by the plant, p50 / p99 / max over the plant's
   newest 65 536 frames (its latency ring, inside the window plus the lead);
 - the actor's own per-frame compute (`step_us`) and obs-received -> cmd-published latency
-  (`latency_us`) from its summary, and guard events in the window (a guarded episode runs the
+  (`latency_us`) over its newest 5000 frames (its status at the window's end), and guard events in the window (a guarded episode runs the
   integrator, so the policy did not answer those frames);
 - learner cycles and policy versions published during the run.
 Prints a markdown table for docs/benchmarks.md and writes realtime.json into the output folder.
@@ -31,7 +33,6 @@ import datetime
 import json
 import os
 import platform
-import shutil
 import sys
 import threading
 import time
@@ -65,7 +66,8 @@ def wait_for(pred, timeout_s: float, children: Children, what: str) -> None:
 
 def one_size(args, history: int, filters: int, out: Path) -> dict:
     sets = [f"loop.loop_hz={args.hz}", "plant.mode=realtime", f"po4ao.history={history}", f"po4ao.filters={filters}",
-            f"po4ao.warmup_episodes={args.warmup_episodes}", f"po4ao.pretrain_cycles={args.pretrain_cycles}"]
+            f"po4ao.warmup_episodes={args.warmup_episodes}", f"po4ao.pretrain_cycles={args.pretrain_cycles}",
+            f"po4ao.guard_factor={args.guard_factor}"]
     cfg = config.load(args.scenario, sets)
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.toml"
@@ -73,11 +75,11 @@ def one_size(args, history: int, filters: int, out: Path) -> dict:
     cpus = sorted(os.sched_getaffinity(0))
     actor_cpu, plant_cpu = cpus[0], cpus[min(1, len(cpus) - 1)]
     learner_cpu = cpus[2] if len(cpus) >= 3 else plant_cpu
-    rt = ["chrt", "-f", "20"] if fifo_permitted() and shutil.which("chrt") else []
+    rt = ["--rt-priority", "20"] if fifo_permitted() else []
     loop, ep = new_loop_name("rt"), plant_endpoint()
     with Children() as children, Watch(loop, [ep]) as watch:
-        plant_argv = service_argv("plant", cfg_path, loop, ep, [], extra=["--no-progress", "--summary-json", str(out / "plant.json")])
-        children.start("plant", [*rt, *plant_argv], out / "plant.log", cpu=plant_cpu)
+        children.start("plant", service_argv("plant", cfg_path, loop, ep, [], extra=[
+            "--no-progress", "--summary-json", str(out / "plant.json"), *rt]), out / "plant.log", cpu=plant_cpu)
         children.start("learner", service_argv("learner", cfg_path, loop, None, [ep], extra=[
             "--device", "cpu", "--cpu", str(learner_cpu), "--summary-json", str(out / "learner.json")]), out / "learner.log")
         children.start("actor", service_argv("actor", cfg_path, loop, None, [ep], extra=[
@@ -109,8 +111,9 @@ def one_size(args, history: int, filters: int, out: Path) -> dict:
         "window_guard_events": end[1].counters.get("guard_events", 0) - start[1].counters.get("guard_events", 0),
         "window_safe_mode_frames": end[0].counters["safe_mode_frames"] - start[0].counters["safe_mode_frames"],
         "e2e_latency_us": {q: plant.get(f"latency_us_{q}") for q in ("p50", "p99", "max")},
-        "actor_step_us": {q: actor.get(f"step_us_{q}") for q in ("p50", "p99", "max")},
-        "actor_latency_us": {q: actor.get(f"latency_us_{q}") for q in ("p50", "p99", "max")},
+        # the actor's own figures over its newest 5000 frames (its status at the window's end: the policy's)
+        "actor_step_us": {q: end[1].counters.get(f"step_us_{q}") for q in ("p50", "p99", "max")},
+        "actor_latency_us": {q: end[1].counters.get(f"latency_us_{q}") for q in ("p50", "p99", "max")},
         "actor_late_frames": actor.get("late_frames"), "actor_skipped_obs": actor.get("skipped_obs"),
         "learner_cycles": learner.get("cycles"), "policy_versions": learner.get("versions_published"),
         "learner_cycle_s_mean": learner.get("cycle_s_mean"),
@@ -124,29 +127,34 @@ def main() -> int:
     p.add_argument("--configs", nargs="+", default=["16x32", "64x64"], help="policy sizes, history x filters")
     p.add_argument("--scenario", default="nominal")
     p.add_argument("--warmup-episodes", type=int, default=3)
-    p.add_argument("--pretrain-cycles", type=int, default=1)
+    p.add_argument("--pretrain-cycles", type=int, default=0)
+    p.add_argument("--guard-factor", type=float, default=1e30,
+                   help="po4ao.guard_factor (default 1e30: off). A learner starved beside the simulated plant makes poor "
+                        "first policies; the guard would hand their frames to the integrator, and its timing would be measured")
     p.add_argument("--lead-s", type=float, default=6.0, help="wait after the policy enters the loop before the window [s]")
-    p.add_argument("--max-settle-s", type=float, default=400.0, help="give up when no policy reaches the loop by then [s]")
+    p.add_argument("--max-settle-s", type=float, default=1200.0, help="give up when no policy reaches the loop by then [s]")
     p.add_argument("--out", type=Path, default=Path("runs") / f"realtime-{time.strftime('%Y%m%d-%H%M%S')}")
     args = p.parse_args()
     out = args.out.resolve()
-    rows = []
-    for c in args.configs:
-        k, f = (int(x) for x in c.lower().split("x"))
-        rows.append(one_size(args, k, f, out / c))
+    out.mkdir(parents=True, exist_ok=True)
     result = {"date": str(datetime.date.today()), "machine": cpu_name(), "python": platform.python_version(),
-              "scenario": args.scenario, "command": " ".join(sys.argv), "rows": rows}
-    (out / "realtime.json").write_text(json.dumps(result, indent=2) + "\n")
+              "scenario": args.scenario, "command": " ".join(sys.argv), "rows": []}
     print(f"{result['date']}, {result['machine']}, Python {result['python']}, scenario {args.scenario}, "
           f"{args.hz:.0f} Hz, {args.seconds:.0f} s window\n")
-    print("| history | filters | dropped in window | end-to-end p50 / p99 / max [us] | actor step p50 / p99 / max [us] "
-          "| actor obs->cmd p50 / p99 [us] | guard events | learner cycles (mean s) |")
-    print("|---|---|---|---|---|---|---|---|")
-    for r in rows:
+    print("| history | filters | dropped in window | safe-mode frames | end-to-end p50 / p99 / max [us] "
+          "| actor step p50 / p99 / max [us] | actor obs->cmd p50 / p99 [us] | guard events | learner cycles (mean s) |")
+    print("|---|---|---|---|---|---|---|---|---|", flush=True)
+    for c in args.configs:  # each row as soon as it is measured
+        k, f = (int(x) for x in c.lower().split("x"))
+        r = one_size(args, k, f, out / c)
+        result["rows"].append(r)
+        (out / "realtime.json").write_text(json.dumps(result, indent=2) + "\n")
         e, s, a = r["e2e_latency_us"], r["actor_step_us"], r["actor_latency_us"]
         print(f"| {r['history']} | {r['filters']} | {r['window_dropped']} / {r['window_frames']} ({r['dropped_pct']:.3f} %) "
+              f"| {r['window_safe_mode_frames']} "
               f"| {e['p50']:.0f} / {e['p99']:.0f} / {e['max']:.0f} | {s['p50']:.0f} / {s['p99']:.0f} / {s['max']:.0f} "
-              f"| {a['p50']:.0f} / {a['p99']:.0f} | {r['window_guard_events']} | {r['learner_cycles']} ({r['learner_cycle_s_mean'] or 0:.1f}) |")
+              f"| {a['p50']:.0f} / {a['p99']:.0f} | {r['window_guard_events']} | {r['learner_cycles']} ({r['learner_cycle_s_mean'] or 0:.1f}) |",
+              flush=True)
     return 0
 
 

@@ -89,6 +89,22 @@ def try_realtime_priority(priority: int = 10) -> bool:
     return True
 
 
+def lower_this_thread(priority: int) -> None:
+    """Move the calling thread (only) to SCHED_FIFO `priority`, when it runs at SCHED_FIFO already.
+
+    The loop services ask for FIFO priority + 1 before they open their Zenoh session, whose threads
+    inherit it, then lower their loop thread to `priority` with this: Zenoh's threads then preempt
+    the loop thread on a shared core, so a message published leaves at once (not after the
+    between-frames work) and one received is taken, and timed, when it comes. At equal FIFO
+    priorities a running loop thread would hold them off until it blocks."""
+    if not hasattr(os, "sched_getscheduler") or os.sched_getscheduler(0) != os.SCHED_FIFO:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:  # pragma: no cover - lowering is always permitted
+        log.info("could not lower the loop thread to SCHED_FIFO %d: %s", priority, exc)
+
+
 def single_torch_thread() -> None:
     """One intra-op and (where still settable) one inter-op torch thread."""
     import torch

@@ -52,6 +52,7 @@ import json
 import logging
 import socket
 import threading
+import time
 import weakref
 from pathlib import Path
 from typing import Any, Callable
@@ -245,7 +246,7 @@ def _to_sample(s: "zenoh.Sample") -> Sample:
             source = str(si.source_id.zid)
     except AttributeError:  # pragma: no cover - no source_info in this zenoh build
         pass
-    return Sample(s.payload.to_bytes(), str(s.key_expr), source)
+    return Sample(s.payload.to_bytes(), str(s.key_expr), source, time.perf_counter_ns())
 
 
 def _as_bytes(payload: Any) -> bytes | bytearray:

@@ -13,7 +13,7 @@ import logging
 import re
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol, runtime_checkable
 
 log = logging.getLogger(__name__)
@@ -49,6 +49,9 @@ class Sample:
 
     Zenoh only carries it when the publisher attaches a `SourceInfo`; every `Publisher` of our
     `Bus` does, so None only comes from foreign publishers (e.g. `z_put`)."""
+    t_ns: int = field(default=0, compare=False)
+    """`time.perf_counter_ns()` when the bus received it (before any queue) [ns]: a reader that
+    takes it later (the plant after measuring the next frame) still times its arrival."""
 
 
 # ---------------------------------------------------------------------------------------------

@@ -26,6 +26,7 @@ from __future__ import annotations
 import itertools
 import logging
 import threading
+import time
 import uuid
 import weakref
 from typing import Callable
@@ -202,7 +203,7 @@ class FakeBus(HandleOwner):
         net, zid = self.network, self._zid
 
         def put(payload: bytes) -> None:
-            net._publish(Sample(bytes(payload), key, zid), reliable)
+            net._publish(Sample(bytes(payload), key, zid, time.perf_counter_ns()), reliable)
 
         return self._track(Publisher(key, kind, put))  # type: ignore[return-value]
 

@@ -138,6 +138,14 @@ class SeqTracker:
         self.last = n_sent - 1
         return missing
 
+    def resume(self, source: str | None, last: int, missing: list[int] = ()) -> None:
+        """Continue a sequence saved with a checkpoint: `last` the newest seq in its replay, `missing`
+        the ones still looked for then (looked for again from now)."""
+        self.source, self.last = source, last
+        now = time.monotonic()
+        self.missing = dict.fromkeys(missing, now)
+        self._fetched.clear()
+
     def take_recovered(self, seq: int) -> bool:
         """A fetched chunk of seq: True if it was still missing (then it counts as recovered)."""
         if self.missing.pop(seq, None) is None:
@@ -234,8 +242,10 @@ class LearnerService:
             except MessageError as exc:
                 self.rejected.add(exc.reason, str(exc))
                 continue
-            with self._seq_lock:
+            with self._seq_lock:  # checked and queued at once: a checkpoint sees both or neither
                 verdict, missing = self.seq.check(chunk.seq, sample.source)
+                if verdict != "duplicate":
+                    self._accept(chunk)
             if verdict == "gap":
                 log.warning("replay: %d chunk(s) missing before seq %d (episode %d; lost on the way or rejected "
                             "here; asking the actor again); %d missing so far",
@@ -246,8 +256,6 @@ class LearnerService:
                 log.info("replay: new sequence from %s at seq %d (actor restarted?)", sample.source, chunk.seq)
             elif verdict == "duplicate":
                 self.rejected.add("duplicate", f"ReplayChunk seq {chunk.seq} received twice")
-                continue
-            self._accept(chunk)
 
     def _accept(self, chunk: ReplayChunk) -> None:
         self.chunks_received += 1
@@ -303,9 +311,10 @@ class LearnerService:
                 continue
             with self._seq_lock:
                 fresh = self.seq.take_recovered(seq)
+                if fresh:
+                    self._accept(chunk)
             if fresh:
                 log.info("replay: seq %d (episode %d) recovered from the actor", seq, chunk.episode)
-                self._accept(chunk)
             return
 
     def _drain(self) -> int:
@@ -366,6 +375,12 @@ class LearnerService:
         state, meta = ckpt.load(p)
         self.trainer.load_state_dict(state)
         self.resumed_version = int(self.trainer.version)
+        replay = meta.get("replay_seq")
+        if isinstance(replay, dict) and replay.get("last") is not None:
+            # continue the actor's sequence where the checkpoint's replay ends: the chunks it shipped
+            # since (received after that checkpoint, or while this learner was down) show as a gap
+            # at the next chunk and are fetched again from the actor (its last 32)
+            self.seq.resume(replay.get("source"), int(replay["last"]), [int(q) for q in replay.get("missing", [])])
         log.info("resumed from %s: policy version %d, warm-up done %s (saved %s)", p, self.resumed_version,
                  self.trainer.warmup_done, time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(meta.get("saved_unix_s", 0)))
                  if "saved_unix_s" in meta else "?")
@@ -374,9 +389,12 @@ class LearnerService:
         if self.checkpoint_path is None:
             return
         t0 = time.perf_counter()
+        with self._seq_lock:  # the replay saved and the sequence position saved agree
+            self._drain()
+            replay = {"source": self.seq.source, "last": self.seq.last, "missing": sorted(self.seq.missing)}
         ckpt.save(self.checkpoint_path, self.trainer.state_dict(),
                   {"loop": self.keys.loop, "scenario": self.cfg.name, "version": int(self.trainer.version),
-                   "saved_unix_s": time.time()})
+                   "saved_unix_s": time.time(), "replay_seq": replay})
         self.checkpoints_saved += 1
         self._last_checkpoint = time.monotonic()
         log.info("checkpoint (%s): version %d saved to %s in %.2f s", why, self.trainer.version,

@@ -28,6 +28,7 @@ import numpy as np
 
 from po4ao.common import cli
 from po4ao.common import config as config_mod
+from po4ao.common.affinity import lower_this_thread, try_realtime_priority
 from po4ao.common.keys import Keys
 from po4ao.common.messages import Calibration, Cmd, MessageError, Obs, Science, Status, decode, encode
 from po4ao.common.rerun_log import ColumnBuffer, Recorder, add_rerun_args, target_from_args
@@ -168,17 +169,17 @@ class PlantService:
                                              strehl=float(sci.strehl(f.psf)), strehl_long=float(sci.strehl()), psf=img)))
         self._seq["science"] += 1
 
-    def _take_cmd(self, frame: int, timeout_s: float) -> Cmd | None:
-        """The first valid Cmd for `frame` within `timeout_s`; everything else is counted and dropped."""
+    def _take_cmd(self, frame: int, timeout_s: float) -> tuple[Cmd, int] | tuple[None, None]:
+        """The first valid Cmd for `frame` within `timeout_s` and when it arrived [perf_counter ns];
+        everything else is counted and dropped."""
         deadline = time.perf_counter() + timeout_s
         while True:
             remaining = deadline - time.perf_counter()
-            if remaining <= 0:
-                return None
-            sample = self._cmd_sub.recv(timeout_s=min(remaining, 0.25))
+            # looked at least once: a command may have come while the plant was busy past the deadline
+            sample = self._cmd_sub.recv(timeout_s=min(max(remaining, 0.0), 0.25))
             if sample is None:
-                if self.stop.is_set():
-                    return None
+                if remaining <= 0 or self.stop.is_set():
+                    return None, None
                 continue
             if sample.source not in self._actor_zids:
                 # not the loop's actor (another process on the key, a test tool, a stale actor)
@@ -195,7 +196,7 @@ class PlantService:
             if cmd.frame > frame:
                 self.rejected.add("frame", f"Cmd for frame {cmd.frame} while frame {frame} is current")
                 continue
-            return cmd
+            return cmd, sample.t_ns
 
     def _set_safe_mode(self, on: bool, why: str = "") -> None:
         if on != self.safe_mode:
@@ -224,9 +225,9 @@ class PlantService:
                 wait = period
             else:
                 wait = timeout if not self.safe_mode else min(timeout, max(10 * period, 0.02))
-            cmd = self._take_cmd(frame, wait)
+            cmd, t_cmd = self._take_cmd(frame, wait)
             if cmd is not None:
-                self.timing.frame(frame, time.perf_counter_ns() - t_pub, False, _policy_in_loop(cmd) > 0)
+                self.timing.frame(frame, t_cmd - t_pub, False, _policy_in_loop(cmd) > 0)
                 self.cmd_frames += 1
                 self._set_safe_mode(False)
                 command = np.asarray(cmd.command, dtype=float)
@@ -256,9 +257,11 @@ class PlantService:
             if ahead:  # the next frame does not depend on this command: simulate it meanwhile
                 self.loop.prefetch()
             deadline = next_tick + period
-            cmd = self._take_cmd(frame, max(deadline - time.perf_counter(), 0.0))
+            cmd, t_cmd = self._take_cmd(frame, max(deadline - time.perf_counter(), 0.0))
+            if cmd is not None and t_cmd > deadline * 1e9:
+                cmd = None  # it came after the tick (the plant only looked later): missed all the same
             if cmd is not None:
-                self.timing.frame(frame, time.perf_counter_ns() - t_pub, False, _policy_in_loop(cmd) > 0)
+                self.timing.frame(frame, t_cmd - t_pub, False, _policy_in_loop(cmd) > 0)
                 self.cmd_frames += 1
                 self._set_safe_mode(False)
                 held = np.asarray(cmd.command, dtype=float)
@@ -271,7 +274,9 @@ class PlantService:
                 command, safe = held, False
                 n_held += 1
             else:
-                self.timing.frame(frame, None, False, False)
+                missed = self._actor_alive.is_set()  # a live actor's command missed the tick: dropped too
+                self.dropped_frames += missed
+                self.timing.frame(frame, None, missed, False)
                 why = "no live actor" if not self._actor_alive.is_set() else (
                     "no command yet" if held is None and n_held == 0 else f"no command for {max_held} ticks")
                 self._set_safe_mode(True, why)
@@ -409,6 +414,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--standalone", action="store_true", help="closed loop on the internal integrator, no bus at all")
     g.add_argument("--frames", type=int, default=None, metavar="N", help="stop after N frames (default: standalone 10000, service: run until stopped)")
     g.add_argument("--realtime", action="store_true", help="tick on the wall clock (same as --set plant.mode=realtime)")
+    g.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                   help="run the loop thread at SCHED_FIFO N and Zenoh's threads at N+1, so that they preempt it "
+                        "(where permitted; default: normal scheduling). Pin the plant with taskset")
     g.add_argument("--wait-actor", type=float, default=60.0, metavar="S", help="lockstep: wait up to S seconds for a live actor before frame 0 (default 60)")
     g.add_argument("--stats-from", type=int, default=None, metavar="FRAME",
                    help="first frame of the summary statistics and the long-exposure PSF (default: half of --frames)")
@@ -432,6 +440,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.realtime:
         cfg.plant.mode = "realtime"
+    if args.rt_priority is not None and not try_realtime_priority(args.rt_priority + 1):
+        print(f"po4ao-plant: --rt-priority {args.rt_priority}: SCHED_FIFO not permitted here; normal scheduling", file=sys.stderr)
     summary_path = args.summary_json or (args.out / "summary.json" if args.out else None)
     telemetry_path = args.telemetry or (args.out / "telemetry.h5" if args.out else None)
     if args.out:
@@ -450,7 +460,8 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 bus_cfg = cli.bus_config_from_args(args)
                 with Recorder("plant", rerun_target) as recorder:
-                    summary = _service(cfg, bus_cfg, args.frames, args.wait_actor, telemetry, stop, args.stats_from, recorder)
+                    summary = _service(cfg, bus_cfg, args.frames, args.wait_actor, telemetry, stop, args.stats_from, recorder,
+                                       args.rt_priority)
     finally:
         if telemetry is not None:
             telemetry.close()
@@ -466,11 +477,13 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _service(cfg, bus_cfg, frames: int | None, wait_actor_s: float, telemetry, stop: threading.Event,
-             stats_from: int | None = None, recorder: Recorder | None = None) -> dict[str, Any]:
+             stats_from: int | None = None, recorder: Recorder | None = None, rt_priority: int | None = None) -> dict[str, Any]:
     from po4ao.common.bus import Bus
 
     system = AOSystem(cfg)
     with Bus(bus_cfg, role="plant") as bus:
+        if rt_priority is not None:
+            lower_this_thread(rt_priority)  # Zenoh's threads, started at +1, now preempt the loop
         service = PlantService(PlantLoop(system, frames=frames, telemetry=telemetry, stats_from=stats_from), bus, bus_cfg,
                                frames, wait_actor_s, recorder)
         service.stop = stop

@@ -215,6 +215,10 @@ def test_learner_killed_actor_keeps_control_and_a_restarted_learner_resumes(serv
     # resumed from its checkpoint (saved after every cycle; the kill may beat the last save), and
     # numbering after the newest version the actor holds
     assert l2["resumed_version"] >= 1 and l2["policy_version"] > max(l2["resumed_version"], v_actor)
+    # and continuing the actor's replay sequence from its checkpoint: the chunks shipped since that
+    # checkpoint (received by the killed learner after it, or shipped while none was up) are a gap,
+    # fetched again from the actor
+    assert l2["seq_restarts"] == 0 and l2["seq_gaps"] >= 1 and l2["chunks_recovered"] >= 1, l2
     assert actor.stop() == 0
     a = json.loads((tmp_path / "actor.json").read_text())
     # newer versions kept coming; at most the restarted learner's re-announcement of its resumed

@@ -53,6 +53,46 @@ def test_actor_cli_refuses_a_core_that_does_not_exist(capsys):
     assert "core 4096 is not available" in capsys.readouterr().err
 
 
+_PRIORITY_SPLIT = """
+import os, threading
+from po4ao.common.affinity import lower_this_thread, try_realtime_priority
+assert try_realtime_priority(11)
+seen = {}
+ready, done = threading.Event(), threading.Event()
+def io():  # stands for a Zenoh thread, started after the process asked for 11
+    seen["io"] = os.sched_getparam(0).sched_priority
+    ready.set(); done.wait(5)
+t = threading.Thread(target=io); t.start(); ready.wait(5)
+lower_this_thread(10)
+seen["loop"] = os.sched_getparam(0).sched_priority
+seen["io_after"] = os.sched_getparam(t.native_id).sched_priority
+done.set(); t.join()
+print(seen["loop"], seen["io"], seen["io_after"])
+"""
+
+
+def _fifo_permitted() -> bool:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except (PermissionError, AttributeError, OSError):
+        return False
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return True
+
+
+@pytest.mark.skipif(not _fifo_permitted(), reason="SCHED_FIFO is not permitted here")
+def test_the_loop_thread_runs_one_fifo_priority_below_the_threads_started_before_it_was_lowered():
+    """The services' split: Zenoh's threads keep the priority they inherited (11), the loop thread
+    drops to 10, so they preempt it on a shared core. In a child process: this one keeps its
+    normal scheduling whatever happens."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _PRIORITY_SPLIT], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["10", "11", "11"]
+
+
 def test_latency_ring_keeps_the_newest_and_reports_percentiles():
     ring = LatencyRing(8)
     assert ring.stats_us("x") == {}
@@ -94,6 +134,10 @@ def test_seq_tracker_follows_missing_numbers_until_recovered_late_or_given_up():
     assert t.check(7, "a") == ("ok", 0) and (t.abandoned, t.gaps, t.gap_events) == (2, 5, 2)
     t.check(10, "a", now=4.0)  # 8, 9 missing, then the publisher restarts: they cannot be asked for
     assert t.check(0, "c") == ("restart", 0) and t.missing == {} and t.abandoned == 4
+    # a learner resumed from a checkpoint continues the sequence it saved: what came since is a gap
+    r = SeqTracker()
+    r.resume("c", 3, [1])
+    assert r.check(7, "c") == ("gap", 3) and sorted(r.missing) == [1, 4, 5, 6]
 
 
 def test_rejections_count_by_reason():
