@@ -328,7 +328,8 @@ class Bus(HandleOwner):
 
     def publisher(self, key: str, *, kind: str) -> Publisher:
         """A publisher on concrete `key`. kind 'latest': express, REAL_TIME, DROP (obs, cmd);
-        'reliable': DATA, BLOCK (replay, policy, status, science)."""
+        'reliable': DATA, BLOCK (replay, policy, the actor's and learner's status); 'lossy': DATA_LOW,
+        DROP (the plant's science and status, from its loop thread)."""
         self._check_open()
         check_key_expr(key, concrete=True)
         check_publisher_kind(kind)
@@ -336,6 +337,9 @@ class Bus(HandleOwner):
             zpub = self._session.declare_publisher(
                 key, express=True, priority=zenoh.Priority.REAL_TIME,
                 congestion_control=zenoh.CongestionControl.DROP)
+        elif kind == "lossy":
+            zpub = self._session.declare_publisher(
+                key, priority=zenoh.Priority.DATA_LOW, congestion_control=zenoh.CongestionControl.DROP)
         else:
             zpub = self._session.declare_publisher(
                 key, priority=zenoh.Priority.DATA, congestion_control=zenoh.CongestionControl.BLOCK)

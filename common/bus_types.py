@@ -22,9 +22,11 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7448"
 """Where the plant listens and the others connect when no endpoint is given."""
 ROLES = ("plant", "actor", "learner", "client")
 """Who opens a bus: the plant listens by default, the others connect."""
-PUBLISHER_KINDS = ("latest", "reliable")
+PUBLISHER_KINDS = ("latest", "reliable", "lossy")
 """'latest': express, REAL_TIME priority, congestion DROP (obs, cmd).
-'reliable': congestion BLOCK, DATA priority (replay, policy, status, science)."""
+'reliable': congestion BLOCK, DATA priority (replay, policy, the actor's and learner's status).
+'lossy': congestion DROP, DATA_LOW priority (the plant's science and status: published from its loop
+thread, which must never wait for a slow viewer's link)."""
 SUBSCRIBER_KINDS = ("latest", "fifo")
 """'latest': ring buffer keeping the newest `size` samples. 'fifo': queue that never drops a sample
 from a 'reliable' publisher (past `size` it grows and warns)."""

@@ -114,8 +114,9 @@ class PlantService:
         k, bus = self.keys, self.bus
         calibration = self._calibration_payload()
         self._obs_pub = bus.publisher(k.obs, kind="latest")
-        self._status_pub = bus.publisher(k.status("plant"), kind="reliable")
-        self._science_pub = bus.publisher(k.science, kind="reliable")
+        # from the loop thread: dropped rather than waited for when a viewer's link is slow
+        self._status_pub = bus.publisher(k.status("plant"), kind="lossy")
+        self._science_pub = bus.publisher(k.science, kind="lossy")
         self._cmd_sub = bus.subscribe(k.cmd, kind="latest", size=64)
         bus.queryable(k.calibration, lambda _payload: calibration)
         bus.watch_liveliness(k.alive_any("actor"), self._on_actor)

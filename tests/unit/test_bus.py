@@ -166,6 +166,16 @@ def test_latest_pubsub_delivers_with_its_qos(net):
     assert raw_r[0].priority == zenoh.Priority.DATA
     assert raw_r[0].congestion_control == zenoh.CongestionControl.BLOCK
 
+    skey = f"{root}/plant/science"  # 'lossy': what the plant's loop thread publishes besides obs
+    ssub = actor.subscribe(skey, kind="latest")
+    raw_s = []
+    actor._session.declare_subscriber(skey, raw_s.append)
+    spub = plant.publisher(skey, kind="lossy")
+    assert put_until_received(spub, ssub).source == plant.zid
+    assert wait_for(lambda: raw_s)
+    assert raw_s[0].priority == zenoh.Priority.DATA_LOW
+    assert raw_s[0].congestion_control == zenoh.CongestionControl.DROP and raw_s[0].express is False
+
 
 def test_recv_timeout_and_wakeup(net):
     plant, actor, root = net
