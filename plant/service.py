@@ -67,6 +67,9 @@ class PlantService:
         self.rejected = Rejections("Cmd", log)
         self.stale_cmds = 0
         self.dropped_frames = 0
+        """Realtime ticks a live actor missed: on the held command or, past cmd_timeout_s, in safe mode."""
+        self.held_frames = 0
+        """Realtime ticks on the last command held (cmd_frames + held_frames + safe-mode frames = frames)."""
         self.cmd_frames = 0
         self.timing = LoopTiming(loop.stats_from)
         self.safe_mode = False
@@ -271,6 +274,7 @@ class PlantService:
                 n_held = 0
             elif self._actor_alive.is_set() and held is not None and n_held < max_held:
                 self.dropped_frames += 1  # missed its tick: hold the last command
+                self.held_frames += 1
                 self.timing.frame(frame, None, True, held_version > 0)
                 command, safe = held, False
                 n_held += 1
@@ -330,6 +334,7 @@ class PlantService:
             "cmd_frames": self.cmd_frames,
             "safe_mode_frames": self.loop.safe_mode_frames,
             "dropped_frames": self.dropped_frames,
+            "held_frames": self.held_frames,
             "stale_cmds": self.stale_cmds,
             "rejected_cmds": self.rejected.total,
             "residual_nm": float(f.residual_nm) if f is not None else 0.0,

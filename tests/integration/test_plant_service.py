@@ -128,7 +128,10 @@ def test_realtime_plant_ticks_on_the_clock_and_reports_drops_and_latency(service
     assert plant.wait(30) == 0, plant.output()
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["frames"] == frames and s["mode"] == "realtime"
-    assert s["cmd_frames"] + s["dropped_frames"] + s["safe_mode_frames"] == frames
+    # each tick is one of: the actor's command, the last one held, safe mode; a live actor's missed
+    # tick is dropped whether it was held or (past the timeout) in safe mode
+    assert s["cmd_frames"] + s["held_frames"] + s["safe_mode_frames"] == frames
+    assert s["held_frames"] <= s["dropped_frames"] <= s["held_frames"] + s["safe_mode_frames"]
     assert s["cmd_frames"] > frames // 2
     assert 0 < s["latency_us_p50"] <= s["latency_us_p99"]
     assert s["frames_per_s"] < 600  # paced by the 500 Hz clock, not free-running (tiny simulates ~4000 frames/s)
