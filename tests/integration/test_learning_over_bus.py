@@ -5,7 +5,9 @@ strong wind and a tip/tilt vibration; after warm-up and training PO4AO's residua
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
+from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 import pytest
@@ -56,8 +58,11 @@ def test_po4ao_beats_the_best_integrator_over_the_bus(services, loop_name, plant
     assert plant.wait(900) == 0, plant.output()
     actor.stop()
     learner.stop()
-    # Then, in this process (not competing with the learner for the CPU): the integrator scan.
-    scan = {g: _integrator_variance(g) for g in (0.3, 0.5, 0.7, 0.9)}
+    # Then, once the services are gone (not competing with the learner for the CPU): the integrator
+    # scan, one gain per core (spawned: this process may hold Zenoh's threads, which fork does not copy).
+    gains = (0.3, 0.5, 0.7, 0.9)
+    with ProcessPoolExecutor(min(len(cpus), len(gains)), mp_context=multiprocessing.get_context("spawn")) as pool:
+        scan = dict(zip(gains, pool.map(_integrator_variance, gains)))
     res = read(tmp_path / "po4ao.h5")["plant"]["residual_nm"].astype(float)
     po4ao = float(np.mean(res[-EVAL:] ** 2))
     best_gain = min(scan, key=scan.get)
