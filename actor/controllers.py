@@ -1,7 +1,7 @@
 """Controllers behind one small interface: `step(obs, previous_command) -> action a_t`.
 
 The runner forms v_t = clip(leak v_(t-1) + a_t) and records the action actually applied. The
-integrator is the plant's law (po4ao.common.integrator); PO4AO keeps history ring buffers on the DM
+integrator is the plant's law (po4ao.common.control.integrator); PO4AO keeps history ring buffers on the DM
 grid and runs the policy with one torch thread, in inference mode, on preallocated tensors.
 
 PO4AOController has two paths computing the same function: the fast one (default,
@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from po4ao.common.networks import Policy, load_policy, same_architecture
+from po4ao.common.control.networks import Policy, load_policy, same_architecture
 
 from .fastpolicy import FastPolicy, PackedPolicy
 

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from po4ao.common.config import Config
-from po4ao.common.networks import make_arch, modal_filter, same_architecture
+from po4ao.common.control.networks import make_arch, modal_filter, same_architecture
 
 from .controllers import IntegratorController, PO4AOController
 

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from po4ao.common.networks import Policy
+from po4ao.common.control.networks import Policy
 
 OFFSETS = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
 """The 3x3 kernel's taps in PyTorch's weight order (ky, kx), as grid offsets."""

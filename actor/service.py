@@ -12,7 +12,7 @@ Controllers (`--controller`):
 - `po4ao` (default): `po4ao.actor.episodes.EpisodeRunner`: warm-up (integrator + exploration
   noise), then the policy, with the divergence guard;
 - `integrator`: `IntegratorRunner` below, the plain leaky integrator forever (the law of
-  `po4ao.common.integrator`, the plant's internal one: v_t = leak v_(t-1) - gain o_t, clamped to
+  `po4ao.common.control.integrator`, the plant's internal one: v_t = leak v_(t-1) - gain o_t, clamped to
   +-1), no learning and no replay. It is the reference for the bus-vs-internal equivalence test.
 
 The per-frame path does no logging and no allocation-heavy work: obs-received -> cmd-published and
@@ -43,16 +43,19 @@ from typing import Any, Callable
 
 import numpy as np
 
-from po4ao.common import cli
+from po4ao.common.service import cli
 from po4ao.common import config as config_mod
-from po4ao.common.affinity import AffinityError
-from po4ao.common.integrator import Integrator
-from po4ao.common.keys import Keys
-from po4ao.common.messages import Cmd, MessageError, Obs, PolicyWeights, ReplayChunk, decode, encode
+from po4ao.common.service.affinity import AffinityError, lower_this_thread
+from po4ao.common.control.integrator import Integrator
+from po4ao.common.transport.keys import Keys
+from po4ao.common.transport.messages import Cmd, MessageError, Obs, PolicyWeights, ReplayChunk, decode, encode
 from po4ao.common.rerun_log import ColumnBuffer, Recorder, add_rerun_args, target_from_args
-from po4ao.common.servicekit import LatencyRing, Rejections, StatusPublisher, fetch_calibration
+from po4ao.common.service.counting import Rejections
+from po4ao.common.service.latency import LatencyRing
+from po4ao.common.transport.calibration_link import fetch_calibration
+from po4ao.common.transport.status_link import StatusPublisher
 
-from .pinning import LOOP_PRIORITY, lower_this_thread, place_actor
+from .placement import LOOP_PRIORITY, place_actor
 
 log = logging.getLogger("po4ao.actor")
 
@@ -83,7 +86,7 @@ RERUN_MAX_FRAMES = 4000
 
 
 class IntegratorRunner:
-    """The plain leaky integrator, forever: the plant's internal law (`po4ao.common.integrator`)
+    """The plain leaky integrator, forever: the plant's internal law (`po4ao.common.control.integrator`)
     with the actor's `control.gain` / `control.leak`. No learning: `take_finished` never returns
     an episode (no replay is shipped) and `offer_weights` refuses every policy. Episodes are still
     counted every `po4ao.episode_frames` frames for the status."""
@@ -205,7 +208,7 @@ class ActorService:
 
     def _take_weights_payload(self, payload: bytes, source: str) -> bool:
         try:
-            w = decode(payload, PolicyWeights, loop=self.keys.loop)
+            w = decode(payload, PolicyWeights, loop=self.keys.loop_name)
         except MessageError as exc:
             self.rejected_weights.add(exc.reason, f"from {source}: {exc}")
             return False
@@ -245,7 +248,7 @@ class ActorService:
                 return
             try:
                 payload = encode(ReplayChunk(
-                    loop=self.keys.loop, seq=self._replay_seq, episode=int(rec.episode),
+                    loop=self.keys.loop_name, seq=self._replay_seq, episode=int(rec.episode),
                     first_frame=int(rec.first_frame), obs=np.asarray(rec.obs, np.float32),
                     actions=np.asarray(rec.actions, np.float32), warmup=bool(rec.warmup),
                     policy_version=int(rec.policy_version)))
@@ -366,7 +369,7 @@ class ActorService:
             self._period_ns = int(1e9 / cal.loop_hz)
             self.runner = self._make_runner(self.cfg, mask, np.array(cal.modal_basis, dtype=np.float32), int(cal.n_controlled))
             log.info("actor ready: loop %r, controller %s, %d actuators, %d controlled modes, %.0f Hz, delay %d frames",
-                     k.loop, self.controller, self.n_act, cal.n_controlled, cal.loop_hz, cal.delay_frames)
+                     k.loop_name, self.controller, self.n_act, cal.n_controlled, cal.loop_hz, cal.delay_frames)
 
             replay_pub = bus.publisher(k.replay, kind="reliable")
             sender = threading.Thread(target=self._replay_sender, args=(replay_pub,), name="actor-replay", daemon=True)
@@ -403,7 +406,7 @@ class ActorService:
             self.state = "running"
             status.publish()
             try:
-                self._loop(obs_sub, cmd_pub)
+                self._answer_frames(obs_sub, cmd_pub)
             finally:
                 self.state = "stopping"
                 self._replay_q.put(None)
@@ -436,8 +439,8 @@ class ActorService:
                 log.warning("%s.%s: the actor runs %r, the plant %r (the actor's value is used for its control law)",
                             section, key, a, b)
 
-    def _loop(self, obs_sub, cmd_pub) -> None:
-        runner, loop_name, n_act = self.runner, self.keys.loop, self.n_act
+    def _answer_frames(self, obs_sub, cmd_pub) -> None:
+        runner, loop_name, n_act = self.runner, self.keys.loop_name, self.n_act
         lat_add, step_add = self.latency.add, self.step_time.add
         period_ns, frames = self._period_ns, self.frames
         clock = time.perf_counter_ns
@@ -543,7 +546,7 @@ class ActorService:
         r = self.runner
         out: dict[str, Any] = {
             "scenario": self.cfg.name,
-            "loop": self.keys.loop,
+            "loop": self.keys.loop_name,
             "controller": self.controller,
             "phase": r.phase if r is not None else "none",
             "in_loop": r.controller if r is not None else "none",
@@ -609,7 +612,7 @@ def main(argv: list[str] | None = None) -> int:
 
     bus_cfg = cli.bus_config_from_args(args)
     with cli.stop_on_signals() as stop:
-        from po4ao.common.bus import Bus
+        from po4ao.common.transport.bus import Bus
 
         with Bus(bus_cfg, role="actor") as bus, Recorder("actor", rerun_target) as recorder:
             lower_this_thread(LOOP_PRIORITY)  # Zenoh's threads, started at +1, now preempt the loop

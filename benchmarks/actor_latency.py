@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/actor_latency.py [--frames 3000] [--history 32 64] [--filters 32 64] [--cpu N] [--winograd]
 
-Random-weight policies built with `po4ao.common.networks` (no Trainer): timing does not depend on
+Random-weight policies built with `po4ao.common.control.networks` (no Trainer): timing does not depend on
 the weights' values. The DM is PAPYRUS's (17x17 grid, 241 actuators, 209 controlled modes; the
 modal basis is a random orthonormal one of the same size, which costs the same). Each figure is the
 distribution (p50 / p99 / max) over `--frames` frames after 300 warm-up frames; the naive and the
@@ -27,7 +27,7 @@ optimised variants run interleaved, frame by frame, so that they share the machi
   same function to float32 rounding: ~1e-5 relative; off by default in the actor).
 
 Pins itself to one core, asks for SCHED_FIFO where permitted, one torch thread (the actor's own
-settings, `po4ao.actor.pinning.place_actor`). Prints a markdown table.
+settings, `po4ao.actor.placement.place_actor`). Prints a markdown table.
 """
 
 from __future__ import annotations
@@ -46,10 +46,11 @@ import torch  # noqa: E402
 
 from po4ao.actor.episodes import EpisodeRunner  # noqa: E402
 from po4ao.actor.fastpolicy import FastPolicy  # noqa: E402
-from po4ao.actor.pinning import available_cpus, place_actor  # noqa: E402
+from po4ao.actor.placement import place_actor  # noqa: E402
+from po4ao.common.service.affinity import available_cpus  # noqa: E402
 from po4ao.common import config  # noqa: E402
 from po4ao.common.geometry import DMGeometry  # noqa: E402
-from po4ao.common.networks import Policy, make_arch, modal_filter, policy_tensors  # noqa: E402
+from po4ao.common.control.networks import Policy, make_arch, modal_filter, policy_tensors  # noqa: E402
 
 N_ACROSS, N_VALID, N_CONTROLLED = 17, 241, 209
 EPISODE = 100

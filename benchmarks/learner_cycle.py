@@ -36,7 +36,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from po4ao.common import config  # noqa: E402
-from po4ao.common.affinity import available_cpus, pin_to_cpu  # noqa: E402
+from po4ao.common.service.affinity import available_cpus, pin_to_cpu  # noqa: E402
 from po4ao.common.geometry import DMGeometry  # noqa: E402
 from po4ao.learner.training import Trainer  # noqa: E402
 

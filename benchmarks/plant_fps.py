@@ -17,14 +17,14 @@ import datetime  # noqa: E402
 import time  # noqa: E402
 
 from po4ao.common import config  # noqa: E402
-from po4ao.plant.runner import PlantLoop  # noqa: E402
+from po4ao.plant.stepper import SystemStepper  # noqa: E402
 from po4ao.plant.sim.system import AOSystem  # noqa: E402
 
 
 def measure(scenario: str, model: str, frames: int, decimation: int) -> tuple[float, float]:
     cfg = config.load(scenario, [f"wfs.model={model}", f"science.decimation={decimation}"])
     t0 = time.perf_counter()
-    loop = PlantLoop(AOSystem(cfg), frames=frames)
+    loop = SystemStepper(AOSystem(cfg), frames=frames)
     init_s = time.perf_counter() - t0
     loop.reset()
     for _ in range(200):  # warm-up

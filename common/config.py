@@ -1,7 +1,7 @@
 """The one configuration: typed dataclasses, TOML scenario presets and `--set` overrides.
 
 Every field carries a one-line docstring with its unit; those docstrings are also what
-`--help` prints for the `--set` keys (see `po4ao.common.cli`).
+`--help` prints for the `--set` keys (see `po4ao.common.service.cli`).
 """
 
 from __future__ import annotations

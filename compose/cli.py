@@ -30,7 +30,8 @@ def _scenarios(args: argparse.Namespace) -> int:
 
 
 def _config(args: argparse.Namespace) -> int:
-    from po4ao.common import cli, config
+    from po4ao.common import config
+    from po4ao.common.service import cli
 
     try:
         cfg = cli.config_from_args(args)
@@ -42,7 +43,7 @@ def _config(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from po4ao.common import cli
+    from po4ao.common.service import cli
 
     p = argparse.ArgumentParser(prog="po4ao", description="PO4AO: reinforcement-learning control for adaptive optics over Zenoh.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")

@@ -10,10 +10,10 @@ import uuid
 from pathlib import Path
 from typing import Any, Callable
 
-from po4ao.common.bus import Bus, endpoint, free_port
+from po4ao.common.transport.bus import Bus, endpoint, free_port
 from po4ao.common.config import BusConfig
-from po4ao.common.keys import Keys
-from po4ao.common.messages import MessageError, Status, decode
+from po4ao.common.transport.keys import Keys
+from po4ao.common.transport.messages import MessageError, Status, decode
 
 from .children import ChildFailed, Children, console_script
 
@@ -105,7 +105,7 @@ class Watch:
 
     def _on_status(self, sample: Any) -> None:
         try:
-            st = decode(sample.payload, Status, loop=self.keys.loop)
+            st = decode(sample.payload, Status, loop=self.keys.loop_name)
         except MessageError:
             return  # not ours to count: the services count what they receive
         with self._lock:

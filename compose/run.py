@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from po4ao.common import cli
+from po4ao.common.service import cli
 from po4ao.common import config as config_mod
 from po4ao.common.rerun_log import Fleet, RerunTarget, parse_target
 
@@ -314,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if opts.loop:
         try:
-            from po4ao.common.keys import check_loop
+            from po4ao.common.transport.keys import check_loop
 
             check_loop(opts.loop)
         except ValueError as exc:

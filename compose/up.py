@@ -17,9 +17,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from po4ao.common import cli
+from po4ao.common.service import cli
 from po4ao.common import config as config_mod
-from po4ao.common.bus_types import DEFAULT_ENDPOINT
+from po4ao.common.transport.bus_types import DEFAULT_ENDPOINT
 from po4ao.common.rerun_log import Fleet, parse_target
 
 from .children import ChildFailed, Children

@@ -7,7 +7,7 @@ so a crash (or SIGKILL) mid-write leaves the previous checkpoint intact, never a
 Security: `load` uses `torch.load(path, weights_only=False)`, i.e. it UNPICKLES. That is acceptable
 only because the file is the learner's OWN checkpoint, written by `save` on this machine, at a path
 given on the learner's command line. Nothing received over the network is ever unpickled: weights
-travel as named float32 arrays (`PolicyWeights`), decoded by `po4ao.common.messages`. Never point
+travel as named float32 arrays (`PolicyWeights`), decoded by `po4ao.common.transport.messages`. Never point
 `--checkpoint` at a file someone else could have written.
 """
 

@@ -41,13 +41,15 @@ from typing import Any, Callable
 
 import numpy as np
 
-from po4ao.common import cli
+from po4ao.common.service import cli
 from po4ao.common import config as config_mod
-from po4ao.common.affinity import AffinityError, pin_to_cpu, single_torch_thread
-from po4ao.common.keys import Keys
-from po4ao.common.messages import MessageError, PolicyWeights, ReplayChunk, Status, decode, encode
+from po4ao.common.service.affinity import AffinityError, pin_to_cpu, single_torch_thread
+from po4ao.common.transport.keys import Keys
+from po4ao.common.transport.messages import MessageError, PolicyWeights, ReplayChunk, Status, decode, encode
 from po4ao.common.rerun_log import Recorder, add_rerun_args, target_from_args
-from po4ao.common.servicekit import Rejections, StatusPublisher, fetch_calibration
+from po4ao.common.service.counting import Rejections
+from po4ao.common.transport.calibration_link import fetch_calibration
+from po4ao.common.transport.status_link import StatusPublisher
 
 from . import checkpoint as ckpt
 
@@ -238,7 +240,7 @@ class LearnerService:
                     return
                 continue
             try:
-                chunk = decode(sample.payload, ReplayChunk, loop=self.keys.loop, n_act=self.n_act)
+                chunk = decode(sample.payload, ReplayChunk, loop=self.keys.loop_name, n_act=self.n_act)
             except MessageError as exc:
                 self.rejected.add(exc.reason, str(exc))
                 continue
@@ -273,7 +275,7 @@ class LearnerService:
             now = time.monotonic()
             while (sample := status_sub.try_recv()) is not None:
                 try:
-                    st = decode(sample.payload, Status, loop=self.keys.loop)
+                    st = decode(sample.payload, Status, loop=self.keys.loop_name)
                 except MessageError:
                     continue  # a status is informative here: the actor's own decoders reject bad ones
                 if sample.source is not None and "replay_chunks" in st.counters:
@@ -302,7 +304,7 @@ class LearnerService:
             return
         for payload in replies:
             try:
-                chunk = decode(payload, ReplayChunk, loop=self.keys.loop, n_act=self.n_act)
+                chunk = decode(payload, ReplayChunk, loop=self.keys.loop_name, n_act=self.n_act)
             except MessageError as exc:
                 self.rejected.add(exc.reason, f"resent seq {seq}: {exc}")
                 continue
@@ -352,7 +354,7 @@ class LearnerService:
         counted in versions_published, which --max-versions limits)."""
         arch, tensors = self.trainer.policy_message()
         tensors = {name: np.ascontiguousarray(np.asarray(t), dtype=np.float32) for name, t in tensors.items()}
-        payload = encode(PolicyWeights(loop=self.keys.loop, seq=self._policy_seq,
+        payload = encode(PolicyWeights(loop=self.keys.loop_name, seq=self._policy_seq,
                                        policy_version=int(self.trainer.version), arch=arch, tensors=tensors))
         pub.put(payload)
         self._policy_seq += 1
@@ -393,7 +395,7 @@ class LearnerService:
             self._drain()
             replay = {"source": self.seq.source, "last": self.seq.last, "missing": sorted(self.seq.missing)}
         ckpt.save(self.checkpoint_path, self.trainer.state_dict(),
-                  {"loop": self.keys.loop, "scenario": self.cfg.name, "version": int(self.trainer.version),
+                  {"loop": self.keys.loop_name, "scenario": self.cfg.name, "version": int(self.trainer.version),
                    "saved_unix_s": time.time(), "replay_seq": replay})
         self.checkpoints_saved += 1
         self._last_checkpoint = time.monotonic()
@@ -471,9 +473,9 @@ class LearnerService:
             bus.liveliness_token(k.alive("learner"))
             self.state = "waiting_warmup"
             log.info("learner ready: loop %r, device %s, %d actuators, %d controlled modes, version %d",
-                     k.loop, self.device, self.n_act, cal.n_controlled, self.trainer.version)
+                     k.loop_name, self.device, self.n_act, cal.n_controlled, self.trainer.version)
             try:
-                self._loop(policy_pub)
+                self._train(policy_pub)
             finally:
                 self.state = "stopping"
                 self.stop.set()
@@ -506,7 +508,7 @@ class LearnerService:
                 if sample is None:
                     continue
                 try:
-                    st = decode(sample.payload, Status, loop=k.loop)
+                    st = decode(sample.payload, Status, loop=k.loop_name)
                 except MessageError:
                     continue
                 seen = int(st.counters.get("policy_version", 0))
@@ -526,7 +528,7 @@ class LearnerService:
         return Trainer(self.cfg.po4ao, mask, modal_basis, n_controlled, self.cfg.control.leak,
                        device=self.device, seed=self.cfg.po4ao.seed)
 
-    def _loop(self, policy_pub) -> None:
+    def _train(self, policy_pub) -> None:
         t = self.trainer
         announced = False
         while not self.stop.is_set():
@@ -575,7 +577,7 @@ class LearnerService:
                            np.array([[float(row[n]) for n in names]]))
 
     def summary(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"scenario": self.cfg.name, "loop": self.keys.loop, "device": self.device,
+        out: dict[str, Any] = {"scenario": self.cfg.name, "loop": self.keys.loop_name, "device": self.device,
                                "n_act": self.n_act}
         out.update(self.counters())
         if self.cycles:
@@ -646,7 +648,7 @@ def main(argv: list[str] | None = None) -> int:
 
     bus_cfg = cli.bus_config_from_args(args)
     with cli.stop_on_signals() as stop:
-        from po4ao.common.bus import Bus
+        from po4ao.common.transport.bus import Bus
 
         with Bus(bus_cfg, role="learner") as bus, Recorder("learner", rerun_target) as recorder:
             service = LearnerService(cfg, bus, Keys(bus_cfg.loop), device=device, checkpoint_path=args.checkpoint,

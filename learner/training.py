@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from po4ao.common.config import PO4AOConfig
-from po4ao.common.networks import Dynamics, Policy, make_arch, modal_filter, policy_tensors, to_grid
+from po4ao.common.control.networks import Dynamics, Policy, make_arch, modal_filter, policy_tensors, to_grid
 
 from .replay import Replay
 

@@ -26,16 +26,17 @@ from typing import Any
 
 import numpy as np
 
-from po4ao.common import cli
+from po4ao.common.service import cli
 from po4ao.common import config as config_mod
-from po4ao.common.affinity import lower_this_thread, try_realtime_priority
-from po4ao.common.keys import Keys
-from po4ao.common.messages import Calibration, Cmd, MessageError, Obs, Science, Status, decode, encode
+from po4ao.common.service.affinity import lower_this_thread, try_realtime_priority
+from po4ao.common.transport.keys import Keys
+from po4ao.common.transport.messages import Calibration, Cmd, MessageError, Obs, Science, Status, decode, encode
 from po4ao.common.rerun_log import ColumnBuffer, Recorder, add_rerun_args, target_from_args
-from po4ao.common.servicekit import LatencyRing, Rejections
+from po4ao.common.service.counting import Rejections
+from po4ao.common.service.latency import LatencyRing
 from po4ao.common.telemetry import TelemetryWriter
 
-from .runner import PlantLoop, run_standalone
+from .stepper import SystemStepper, run_standalone
 from .sim.system import AOSystem
 
 log = logging.getLogger("po4ao.plant")
@@ -53,11 +54,11 @@ RERUN_PSF_EVERY = 1000
 class PlantService:
     """The plant on the bus: publishes observations, applies validated commands, falls back to safe mode."""
 
-    def __init__(self, loop: PlantLoop, bus: Any, bus_cfg: config_mod.BusConfig, frames: int | None, wait_actor_s: float,
+    def __init__(self, stepper: SystemStepper, bus: Any, bus_cfg: config_mod.BusConfig, frames: int | None, wait_actor_s: float,
                  recorder: Recorder | None = None):
-        self.loop = loop
-        self.system = loop.system
-        self.cfg = loop.system.cfg
+        self.stepper = stepper
+        self.system = stepper.system
+        self.cfg = stepper.system.cfg
         self.bus = bus
         self.keys = Keys(bus_cfg.loop)
         self.frames = frames
@@ -71,7 +72,7 @@ class PlantService:
         self.held_frames = 0
         """Realtime ticks on the last command held (cmd_frames + held_frames + safe-mode frames = frames)."""
         self.cmd_frames = 0
-        self.timing = LoopTiming(loop.stats_from)
+        self.timing = LoopTiming(stepper.stats_from)
         self.safe_mode = False
         self.state = "starting"
         self._actor_alive = threading.Event()
@@ -87,7 +88,7 @@ class PlantService:
         cal = self.system.calibration
         return encode(
             Calibration(
-                loop=self.keys.loop,
+                loop=self.keys.loop_name,
                 mask=np.asarray(self.system.geometry.mask),
                 modal_basis=cal.modal_basis.astype(np.float32),
                 n_controlled=cal.n_controlled,
@@ -126,8 +127,8 @@ class PlantService:
         bus.liveliness_token(k.alive("plant"))
         bus.liveliness_token(k.alive_token("plant", bus.zid))  # names this session: the actor takes Obs only from it
         log.info("plant up: loop %r, %s mode, scenario %s, %d actuators, %d controlled modes",
-                 k.loop, self.cfg.plant.mode, self.cfg.name, self.n_act, self.system.calibration.n_controlled)
-        self.loop.reset()
+                 k.loop_name, self.cfg.plant.mode, self.cfg.name, self.n_act, self.system.calibration.n_controlled)
+        self.stepper.reset()
         if self.cfg.plant.mode == "lockstep":
             self._wait_for_actor()
             self.state = "running"
@@ -154,12 +155,12 @@ class PlantService:
 
     # -- the loop ----------------------------------------------------------------------------------
     def _done(self) -> bool:
-        return self.stop.is_set() or (self.frames is not None and self.loop.n_recorded >= self.frames)
+        return self.stop.is_set() or (self.frames is not None and self.stepper.n_recorded >= self.frames)
 
     def _publish_obs(self) -> int:
-        f = self.loop.current
+        f = self.stepper.current
         t_ns = time.time_ns()
-        self._obs_pub.put(encode(Obs(loop=self.keys.loop, seq=self._seq["obs"], t_ns=t_ns, frame=f.frame,
+        self._obs_pub.put(encode(Obs(loop=self.keys.loop_name, seq=self._seq["obs"], t_ns=t_ns, frame=f.frame,
                                      obs=f.obs.astype(np.float32), residual_nm=float(f.residual_nm), safe_mode=self.safe_mode)))
         self._seq["obs"] += 1
         if f.psf is not None:
@@ -169,7 +170,7 @@ class PlantService:
     def _publish_science(self, f) -> None:
         sci = self.system.science
         img = (sci.cut(f.psf) / sci.peak_dl).astype(np.float32)
-        self._science_pub.put(encode(Science(loop=self.keys.loop, seq=self._seq["science"], frame=f.frame,
+        self._science_pub.put(encode(Science(loop=self.keys.loop_name, seq=self._seq["science"], frame=f.frame,
                                              strehl=float(sci.strehl(f.psf)), strehl_long=float(sci.strehl()), psf=img)))
         self._seq["science"] += 1
 
@@ -187,10 +188,10 @@ class PlantService:
                 continue
             if sample.source not in self._actor_zids:
                 # not the loop's actor (another process on the key, a test tool, a stale actor)
-                self.rejected.add("publisher", f"Cmd from session {sample.source} which holds no actor token of loop {self.keys.loop}")
+                self.rejected.add("publisher", f"Cmd from session {sample.source} which holds no actor token of loop {self.keys.loop_name}")
                 continue
             try:
-                cmd = decode(sample.payload, Cmd, loop=self.keys.loop, n_act=self.n_act)
+                cmd = decode(sample.payload, Cmd, loop=self.keys.loop_name, n_act=self.n_act)
             except MessageError as exc:
                 self.rejected.add(exc.reason, str(exc))
                 continue
@@ -221,7 +222,7 @@ class PlantService:
                 # at most loop_hz; a frame that took longer is not made up by a burst
                 next_step = max(next_step + period, time.perf_counter())
                 _sleep_until(next_step)
-            frame = self.loop.current.frame
+            frame = self.stepper.current.frame
             t_pub = self._publish_obs()
             # No live actor: wait a frame period. Safe mode with a live actor: a short grace (a slow
             # actor can still catch up and take over again) instead of the full timeout every frame.
@@ -235,12 +236,12 @@ class PlantService:
                 self.cmd_frames += 1
                 self._set_safe_mode(False)
                 command = np.asarray(cmd.command, dtype=float)
-                self.loop.advance(command, policy_version=_policy_in_loop(cmd))
+                self.stepper.advance(command, policy_version=_policy_in_loop(cmd))
             else:
                 self.timing.frame(frame, None, False, False)
                 self._set_safe_mode(True, "no live actor" if not self._actor_alive.is_set() else f"no command within {wait:.3f} s")
-                command = self.loop.internal_command()
-                self.loop.advance(command, safe_mode=True)
+                command = self.stepper.internal_command()
+                self.stepper.advance(command, safe_mode=True)
             self._to_rerun(command)
             self._publish_status()
 
@@ -251,15 +252,15 @@ class PlantService:
         held_version = 0
         max_held = max(1, round(self.cfg.plant.cmd_timeout_s * self.cfg.loop.loop_hz))
         n_held = 0  # consecutive ticks on a held command: a stalled actor keeps its token alive
-        ahead = self.loop.system.delay >= 2
+        ahead = self.stepper.system.delay >= 2
         if ahead:
             log.info("realtime: each next frame is measured while the actor computes (loop delay %d frames)",
-                     self.loop.system.delay)
+                     self.stepper.system.delay)
         while not self._done():
-            frame = self.loop.current.frame
+            frame = self.stepper.current.frame
             t_pub = self._publish_obs()
             if ahead:  # the next frame does not depend on this command: simulate it meanwhile
-                self.loop.prefetch()
+                self.stepper.prefetch()
             deadline = next_tick + period
             cmd, t_cmd = self._take_cmd(frame, max(deadline - time.perf_counter(), 0.0))
             if cmd is not None and t_cmd > deadline * 1e9:
@@ -285,10 +286,10 @@ class PlantService:
                 why = "no live actor" if not self._actor_alive.is_set() else (
                     "no command yet" if held is None and n_held == 0 else f"no command for {max_held} ticks")
                 self._set_safe_mode(True, why)
-                command, safe = self.loop.internal_command(), True
+                command, safe = self.stepper.internal_command(), True
                 held = None
             _sleep_until(deadline)  # apply at the tick, not before: the frame rate is the wall clock's
-            self.loop.advance(command, safe_mode=safe, policy_version=held_version)
+            self.stepper.advance(command, safe_mode=safe, policy_version=held_version)
             next_tick = deadline if time.perf_counter() - deadline < period else time.perf_counter()
             self._to_rerun(command)
             self._publish_status()
@@ -300,9 +301,9 @@ class PlantService:
         rec = self.rerun
         if not rec.enabled:
             return
-        f, s = self.loop.current, self.system
+        f, s = self.stepper.current, self.system
         now = time.time_ns()
-        row = self.loop.last
+        row = self.stepper.last
         self._rr.add(f.frame - 1, now, row["residual_nm"], row["strehl"], row["n_saturated"], row["safe_mode"], self.dropped_frames)
         if self._rr.full:
             rec.send(self._rr)
@@ -328,11 +329,11 @@ class PlantService:
         return out
 
     def counters(self) -> dict[str, float]:
-        f = self.loop.current
+        f = self.stepper.current
         c: dict[str, float] = {
-            "frames": self.loop.n_recorded,
+            "frames": self.stepper.n_recorded,
             "cmd_frames": self.cmd_frames,
-            "safe_mode_frames": self.loop.safe_mode_frames,
+            "safe_mode_frames": self.stepper.safe_mode_frames,
             "dropped_frames": self.dropped_frames,
             "held_frames": self.held_frames,
             "stale_cmds": self.stale_cmds,
@@ -350,7 +351,7 @@ class PlantService:
         if not force and now - self._last_status < self.cfg.plant.status_period_s:
             return
         self._last_status = now
-        msg = Status(loop=self.keys.loop, seq=self._seq["status"], service="plant", state=self.state,
+        msg = Status(loop=self.keys.loop_name, seq=self._seq["status"], service="plant", state=self.state,
                      counters=self.counters(), message=f"{self.cfg.name}, {self.cfg.plant.mode}")
         self._status_pub.put(encode(msg))
         self._seq["status"] += 1
@@ -358,8 +359,8 @@ class PlantService:
     def summary(self) -> dict[str, Any]:
         extra: dict[str, Any] = {k: v for k, v in self.counters().items() if k not in ("residual_nm", "saturated_actuators")}
         extra.update(self.timing_summary())
-        extra.update(mode=self.cfg.plant.mode, loop=self.keys.loop, paced=bool(self.cfg.plant.paced))
-        return self.loop.finish(extra)
+        extra.update(mode=self.cfg.plant.mode, loop=self.keys.loop_name, paced=bool(self.cfg.plant.paced))
+        return self.stepper.finish(extra)
 
 
 class LoopTiming:
@@ -484,13 +485,13 @@ def main(argv: list[str] | None = None) -> int:
 
 def _service(cfg, bus_cfg, frames: int | None, wait_actor_s: float, telemetry, stop: threading.Event,
              stats_from: int | None = None, recorder: Recorder | None = None, rt_priority: int | None = None) -> dict[str, Any]:
-    from po4ao.common.bus import Bus
+    from po4ao.common.transport.bus import Bus
 
     system = AOSystem(cfg)
     with Bus(bus_cfg, role="plant") as bus:
         if rt_priority is not None:
             lower_this_thread(rt_priority)  # Zenoh's threads, started at +1, now preempt the loop
-        service = PlantService(PlantLoop(system, frames=frames, telemetry=telemetry, stats_from=stats_from), bus, bus_cfg,
+        service = PlantService(SystemStepper(system, frames=frames, telemetry=telemetry, stats_from=stats_from), bus, bus_cfg,
                                frames, wait_actor_s, recorder)
         service.stop = stop
         return service.run()

@@ -7,8 +7,8 @@ import time
 
 import numpy as np
 
-from po4ao.common import messages as m
-from po4ao.common.keys import Keys
+from po4ao.common.transport import messages as m
+from po4ao.common.transport.keys import Keys
 from po4ao.common.telemetry import read
 
 # Small learning settings for `tiny` (9x9 DM, 69 actuators): 200-frame episodes, 3 warm-up

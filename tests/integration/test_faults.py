@@ -14,11 +14,11 @@ import pytest
 
 from po4ao.common import config
 from po4ao.common.geometry import DMGeometry
-from po4ao.common.keys import Keys
-from po4ao.common.messages import Cmd, Obs, PolicyWeights, ReplayChunk, Status, decode, encode
-from po4ao.common.networks import Policy, make_arch, modal_filter, policy_tensors
+from po4ao.common.transport.keys import Keys
+from po4ao.common.transport.messages import Cmd, Obs, PolicyWeights, ReplayChunk, Status, decode, encode
+from po4ao.common.control.networks import Policy, make_arch, modal_filter, policy_tensors
 from po4ao.common.rerun_log import entity_rows
-from po4ao.common.servicekit import fetch_calibration
+from po4ao.common.transport.calibration_link import fetch_calibration
 
 TINY = ["--scenario", "tiny", "--set", "po4ao.episode_frames=200", "--set", "po4ao.warmup_episodes=2",
         "--set", "po4ao.pretrain_cycles=1", "--set", "plant.cmd_timeout_s=0.3"]
@@ -73,7 +73,7 @@ def _wait_status(bus, keys: Keys, service: str, pred, timeout_s: float):
         while time.monotonic() < deadline:
             s = sub.recv(timeout_s=0.5)
             if s is not None:
-                st = decode(s.payload, Status, loop=keys.loop)
+                st = decode(s.payload, Status, loop=keys.loop_name)
                 if pred(st):
                     return st
         return None

@@ -14,7 +14,7 @@ import pytest
 
 from po4ao.common import config
 from po4ao.common.telemetry import read
-from po4ao.plant.runner import PlantLoop
+from po4ao.plant.stepper import SystemStepper
 from po4ao.plant.sim.system import AOSystem
 
 SCENARIO = "tiny"
@@ -36,7 +36,7 @@ EVAL = 5_000  # the last frames: the same turbulence and noise draws for every c
 def _integrator_variance(gain: float) -> float:
     """The plant's internal integrator on the same seed and frames (what `po4ao-plant --standalone` runs)."""
     cfg = config.load(SCENARIO, [*HARD, f"control.gain={gain}"])
-    loop = PlantLoop(AOSystem(cfg), frames=FRAMES)
+    loop = SystemStepper(AOSystem(cfg), frames=FRAMES)
     loop.reset()
     for _ in range(FRAMES):
         loop.advance(loop.internal_command())

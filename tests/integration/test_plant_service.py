@@ -7,9 +7,9 @@ import json
 import msgpack
 import numpy as np
 
-from po4ao.common import messages as m
-from po4ao.common.integrator import Integrator
-from po4ao.common.keys import Keys
+from po4ao.common.transport import messages as m
+from po4ao.common.control.integrator import Integrator
+from po4ao.common.transport.keys import Keys
 from po4ao.common.telemetry import read
 
 FRAMES = 400

@@ -12,9 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from po4ao.common.bus import Bus, free_port
+from po4ao.common.transport.bus import Bus, free_port
 from po4ao.common.config import BusConfig
-from po4ao.common.keys import Keys
+from po4ao.common.transport.keys import Keys
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "operations.md"
 HOSTS = ("actor.papyrus.ohp", "rtc.papyrus.ohp", "learner.papyrus.ohp", "viewer.papyrus.ohp")

@@ -17,7 +17,7 @@ import scipy.signal
 from po4ao.analysis import analyze as an
 from po4ao.common import config as config_mod
 from po4ao.common.telemetry import TelemetryWriter
-from po4ao.plant.runner import run_standalone
+from po4ao.plant.stepper import run_standalone
 
 PO4AO = Path(sys.executable).with_name("po4ao")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -1,4 +1,4 @@
-"""The Zenoh bus (po4ao.common.bus): real Zenoh sessions over loopback, in-process and one subprocess.
+"""The Zenoh bus (po4ao.common.transport.bus): real Zenoh sessions over loopback, in-process and one subprocess.
 
 No fixed ports (free_port), no wall-clock assertions: waits have generous timeouts and only bound
 how long a failing test takes.
@@ -21,7 +21,7 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
-from po4ao.common.bus import (  # noqa: E402
+from po4ao.common.transport.bus import (  # noqa: E402
     DEFAULT_ENDPOINT,
     LEASE_MS,
     Bus,
@@ -32,7 +32,7 @@ from po4ao.common.bus import (  # noqa: E402
     free_port,
     zenoh_config,
 )
-from po4ao.common.bus_types import BusLike  # noqa: E402
+from po4ao.common.transport.bus_types import BusLike  # noqa: E402
 from po4ao.common.config import BusConfig  # noqa: E402
 
 WAIT_S = 10.0
@@ -408,7 +408,7 @@ def test_actor_started_before_the_listener_connects_when_it_comes_up():
 
 _CHILD = """
 import sys, time
-from po4ao.common.bus import Bus
+from po4ao.common.transport.bus import Bus
 from po4ao.common.config import BusConfig
 ep, loop = sys.argv[1], sys.argv[2]
 bus = Bus(BusConfig(loop=loop, connect=[ep]), role="actor")

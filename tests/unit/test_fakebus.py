@@ -1,4 +1,4 @@
-"""The in-process bus (po4ao.common.fakebus): the same semantics as the Zenoh bus, no Zenoh."""
+"""The in-process bus (po4ao.common.transport.fakebus): the same semantics as the Zenoh bus, no Zenoh."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import time
 
 import pytest
 
-from po4ao.common.bus_types import BusLike, Sample, check_key_expr, includes, intersects
-from po4ao.common.cli import add_bus_args, bus_config_from_args
+from po4ao.common.transport.bus_types import BusLike, Sample, check_key_expr, includes, intersects
+from po4ao.common.service.cli import add_bus_args, bus_config_from_args
 from po4ao.common.config import BusConfig
-from po4ao.common.fakebus import FakeBus, FakeNetwork
+from po4ao.common.transport.fakebus import FakeBus, FakeNetwork
 
 
 @pytest.fixture

@@ -17,7 +17,7 @@ from po4ao.actor.episodes import EpisodeRunner
 from po4ao.actor.fastpolicy import FastPolicy
 from po4ao.common import config
 from po4ao.common.geometry import DMGeometry
-from po4ao.common.networks import Policy, make_arch, modal_filter, policy_tensors
+from po4ao.common.control.networks import Policy, make_arch, modal_filter, policy_tensors
 
 TOL = 1e-5
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from po4ao.common.keys import SERVICES, Keys, check_loop
+from po4ao.common.transport.keys import SERVICES, Keys, check_loop
 
 
 def all_keys(k: Keys) -> list[str]:
@@ -56,7 +56,7 @@ def test_loop_isolation_zenoh(a, b):
 
 @pytest.mark.parametrize("name", ["papyrus", "test-1.2_X", "a", "A" * 64, "..."])
 def test_valid_loop_names(name):
-    assert Keys(name).loop == check_loop(name) == name
+    assert Keys(name).loop_name == check_loop(name) == name
 
 
 @pytest.mark.parametrize("name, words", [

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from po4ao.common import config
-from po4ao.plant.runner import PlantLoop
+from po4ao.plant.stepper import SystemStepper
 from po4ao.plant.sim.system import AOSystem
 
 NO_TURBULENCE = ("atmosphere.seeing_arcsec=1e-12", "wfs.noise=false")  # r0 ~ 1e11 m: OPD ~ 1e-17 m
@@ -53,7 +53,7 @@ def test_emccd_excess_noise_doubles_the_photon_noise_variance(make_system):
 
 
 def _closed_loop(system: AOSystem, frames: int, seed: int = 11) -> tuple[dict, np.ndarray]:
-    loop = PlantLoop(system, frames=frames)
+    loop = SystemStepper(system, frames=frames)
     loop.reset(seed)
     for _ in range(frames):
         loop.advance(loop.internal_command())
@@ -83,7 +83,7 @@ def test_long_exposure_strehl_rises_with_gain_from_0_1_to_0_5(make_system):
 
 def test_measuring_the_next_frame_ahead_gives_the_same_run(tmp_path):
     """With a 2-frame delay frame t + 1 does not depend on v_t: a realtime plant measures it while
-    the actor computes (`PlantLoop.prefetch`). The run is the same, frame for frame: observations,
+    the actor computes (`SystemStepper.prefetch`). The run is the same, frame for frame: observations,
     figures, telemetry (modal residuals, PSF cut-outs) and the long exposure of the statistics window."""
     import h5py
 
@@ -94,7 +94,7 @@ def test_measuring_the_next_frame_ahead_gives_the_same_run(tmp_path):
     runs = []
     for ahead in (False, True):
         with TelemetryWriter(tmp_path / f"{ahead}.h5") as tw:
-            loop = PlantLoop(AOSystem(cfg), frames=frames, telemetry=tw, stats_from=stats_from)
+            loop = SystemStepper(AOSystem(cfg), frames=frames, telemetry=tw, stats_from=stats_from)
             loop.reset(3)
             obs = []
             for _ in range(frames):
@@ -115,7 +115,7 @@ def test_measuring_the_next_frame_ahead_gives_the_same_run(tmp_path):
 
 
 def test_measuring_ahead_needs_a_delay_of_two_frames():
-    loop = PlantLoop(AOSystem(config.load("tiny", ["loop.delay_frames=1"])), frames=10)
+    loop = SystemStepper(AOSystem(config.load("tiny", ["loop.delay_frames=1"])), frames=10)
     loop.reset(1)
     assert not loop.prefetch()
     with pytest.raises(RuntimeError):

@@ -9,9 +9,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from po4ao.common import messages as M
+from po4ao.common.transport import messages as M
 from po4ao.common.geometry import DMGeometry
-from po4ao.common.messages import (
+from po4ao.common.transport.messages import (
     REASONS, Calibration, Cmd, MessageError, Obs, PolicyWeights, ReplayChunk, Science, Status, decode, encode,
 )
 

@@ -8,10 +8,10 @@ import torch
 
 from po4ao.actor.episodes import EpisodeRunner
 from po4ao.common import config
-from po4ao.common import messages as m
-from po4ao.common.fakebus import FakeBus, FakeNetwork
-from po4ao.common.keys import Keys
-from po4ao.common.networks import Policy, make_arch, modal_filter
+from po4ao.common.transport import messages as m
+from po4ao.common.transport.fakebus import FakeBus, FakeNetwork
+from po4ao.common.transport.keys import Keys
+from po4ao.common.control.networks import Policy, make_arch, modal_filter
 from po4ao.learner.replay import Replay
 from po4ao.learner.training import Trainer
 

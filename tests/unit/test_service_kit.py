@@ -12,13 +12,14 @@ import numpy as np
 import pytest
 
 from po4ao.common import config as config_mod
-from po4ao.common import messages as m
-from po4ao.common.affinity import AffinityError, available_cpus, pin_to_cpu
+from po4ao.common.transport import messages as m
+from po4ao.common.service.affinity import AffinityError, available_cpus, pin_to_cpu
 from po4ao.common.config import BusConfig
-from po4ao.common.fakebus import FakeBus, FakeNetwork
-from po4ao.common.integrator import Integrator
-from po4ao.common.keys import Keys
-from po4ao.common.servicekit import LatencyRing, Rejections
+from po4ao.common.transport.fakebus import FakeBus, FakeNetwork
+from po4ao.common.control.integrator import Integrator
+from po4ao.common.transport.keys import Keys
+from po4ao.common.service.counting import Rejections
+from po4ao.common.service.latency import LatencyRing
 from po4ao.learner.service import LearnerService, SeqTracker
 
 LOOP = "unit"
@@ -55,7 +56,7 @@ def test_actor_cli_refuses_a_core_that_does_not_exist(capsys):
 
 _PRIORITY_SPLIT = """
 import os, threading
-from po4ao.common.affinity import lower_this_thread, try_realtime_priority
+from po4ao.common.service.affinity import lower_this_thread, try_realtime_priority
 assert try_realtime_priority(11)
 seen = {}
 ready, done = threading.Event(), threading.Event()
@@ -304,7 +305,7 @@ def test_actor_answers_only_plant_sessions_and_follows_a_restarted_plant():
 
 def test_actor_po4ao_swaps_weights_at_episode_boundaries_and_ships_replay():
     from po4ao.actor.service import ActorService
-    from po4ao.common.networks import Policy, make_arch, modal_filter, policy_tensors
+    from po4ao.common.control.networks import Policy, make_arch, modal_filter, policy_tensors
 
     net = FakeNetwork()
     cal = _calibration()

@@ -59,7 +59,7 @@ from typing import Any, Callable
 
 import zenoh
 
-from po4ao.common.bus_types import (
+from po4ao.common.transport.bus_types import (
     HandleOwner,
     BusError,
     DEFAULT_ENDPOINT,
@@ -74,7 +74,7 @@ from po4ao.common.bus_types import (
     safe_call,
 )
 from po4ao.common.config import BusConfig
-from po4ao.common.keys import check_loop
+from po4ao.common.transport.keys import check_loop
 
 __all__ = [
     "DEFAULT_ENDPOINT",
@@ -275,7 +275,7 @@ class Bus(HandleOwner):
     everything it declared and closes the session.
 
     `role` in ROLES decides the default endpoints (see `zenoh_config`). Keys are full key
-    expressions (build them with `po4ao.common.keys.Keys`); publication and token keys are concrete.
+    expressions (build them with `po4ao.common.transport.keys.Keys`); publication and token keys are concrete.
     """
 
     def __init__(self, cfg: BusConfig, *, role: str) -> None:

@@ -1,16 +1,11 @@
-"""The actor's CPU placement: one pinned core, real-time priority where permitted, one torch thread.
-
-The helpers live in `po4ao.common.affinity` (the learner uses them too); this module is the
-actor's entry point to them.
-"""
+"""The actor's CPU placement: one pinned core, real-time priority where permitted, one torch thread
+(built on `po4ao.common.service.affinity`, which the learner uses too)."""
 
 from __future__ import annotations
 
-from po4ao.common.affinity import (AffinityError, available_cpus, lower_this_thread, pin_to_cpu, single_torch_thread,
-                                   try_realtime_priority)
+from po4ao.common.service.affinity import pin_to_cpu, single_torch_thread, try_realtime_priority
 
-__all__ = ["AffinityError", "available_cpus", "pin_to_cpu", "try_realtime_priority", "place_actor", "LOOP_PRIORITY",
-           "lower_this_thread"]
+__all__ = ["place_actor", "LOOP_PRIORITY"]
 
 LOOP_PRIORITY = 10
 """SCHED_FIFO priority of the actor's loop thread; its Zenoh threads run one above (see `place_actor`)."""

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from po4ao.common import config as config_mod
-from po4ao.common.integrator import Integrator
+from po4ao.common.control.integrator import Integrator
 from po4ao.common.telemetry import TelemetryWriter
 
 from .sim.system import AOSystem, Frame
@@ -27,7 +27,7 @@ ROW_KEYS = ("residual_nm", "open_loop_nm", "oracle_nm", "strehl", "n_saturated",
 """The figures recorded for every frame."""
 
 
-class PlantLoop:
+class SystemStepper:
     """Steps an `AOSystem`; keeps the figures of every frame and, when asked, writes telemetry.
 
     The closed-loop statistics and the long-exposure PSF are taken from frame `stats_from` on:
@@ -237,7 +237,7 @@ def run_standalone(
     """Closed loop on the plant's internal integrator, no bus: `frames` frames from reset (or until `stop`)."""
     from tqdm import tqdm
 
-    loop = PlantLoop(AOSystem(cfg), frames=frames, telemetry=telemetry, stats_from=stats_from)
+    loop = SystemStepper(AOSystem(cfg), frames=frames, telemetry=telemetry, stats_from=stats_from)
     loop.reset()
     with tqdm(total=frames, desc=f"{cfg.name} closed loop", unit="frame", disable=not progress, mininterval=0.5) as bar:
         for i in range(frames):

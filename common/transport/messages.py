@@ -27,7 +27,7 @@ from typing import Any, ClassVar
 import msgpack
 import numpy as np
 
-from po4ao.common.keys import MAX_LOOP_LEN, SERVICES, check_loop
+from po4ao.common.transport.keys import MAX_LOOP_LEN, SERVICES, check_loop
 
 VERSION = 1
 """The message version this build writes (and the only one it reads)."""
@@ -75,6 +75,9 @@ class Message:
 
     loop: str
     """Loop name (the <loop> of po4ao/<loop>/...)."""
+    session: str = ""
+    """Sender's Zenoh session id, as its liveliness token names it (lowercase hex; '' when it holds none).
+    Receivers that act only on a token holder's messages (the plant on Cmd, the actor on Obs) check it."""
     seq: int = 0
     """Sender's sequence number on this key, from 0 [-]."""
     t_ns: int = field(default_factory=time.time_ns)
@@ -444,7 +447,7 @@ class _Counters:
         return out
 
 
-_ENVELOPE = {"loop": _Str(), "seq": _Int(), "t_ns": _Int()}
+_ENVELOPE = {"loop": _Str(), "session": _Str(), "seq": _Int(), "t_ns": _Int()}
 _F32 = {1: _Array(_F4, 1), 2: _Array(_F4, 2)}
 _SPECS: dict[type, dict[str, Any]] = {
     Obs: {"frame": _Int(), "obs": _F32[1], "residual_nm": _Float(), "safe_mode": _Bool()},

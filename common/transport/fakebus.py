@@ -1,4 +1,4 @@
-"""An in-process bus with the interface and semantics of `po4ao.common.bus.Bus`, without Zenoh.
+"""An in-process bus with the interface and semantics of `po4ao.common.transport.bus.Bus`, without Zenoh.
 
 `FakeNetwork()` is the shared in-memory broker; every `FakeBus(network, role=...)` on it sees the
 others (and itself, as a Zenoh session does). So the whole loop (plant, actor, learner) runs in
@@ -31,7 +31,7 @@ import uuid
 import weakref
 from typing import Callable
 
-from po4ao.common.bus_types import (
+from po4ao.common.transport.bus_types import (
     HandleOwner,
     DEFAULT_SIZE,
     Handle,
@@ -46,7 +46,7 @@ from po4ao.common.bus_types import (
     safe_call,
 )
 from po4ao.common.config import BusConfig
-from po4ao.common.keys import check_loop
+from po4ao.common.transport.keys import check_loop
 
 __all__ = ["FakeBus", "FakeNetwork", "Handle", "Publisher", "Sample", "Subscription"]
 

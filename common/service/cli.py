@@ -12,9 +12,9 @@ import threading
 from collections.abc import Iterator
 import sys
 
-from po4ao.common.bus_types import DEFAULT_ENDPOINT
+from po4ao.common.transport.bus_types import DEFAULT_ENDPOINT
 from po4ao.common.config import BusConfig, field_docs
-from po4ao.common.keys import check_loop
+from po4ao.common.transport.keys import check_loop
 
 # ---------------------------------------------------------------------------------------------
 # Bus arguments

@@ -1,5 +1,5 @@
-"""Bus-neutral types shared by the Zenoh bus (`po4ao.common.bus`) and the in-process fake
-(`po4ao.common.fakebus`), so that both return the same objects and services can be written
+"""Bus-neutral types shared by the Zenoh bus (`po4ao.common.transport.bus`) and the in-process fake
+(`po4ao.common.transport.fakebus`), so that both return the same objects and services can be written
 against the `BusLike` protocol.
 
 Nothing here imports zenoh.
@@ -128,7 +128,7 @@ class Subscription(Handle):
     `dropped`). kind 'fifo': a queue that never loses a sample from a 'reliable' (BLOCK) publisher:
     past `size` samples it keeps queueing (counted in `overflowed`, logged) rather than make the
     delivering thread wait, because on Zenoh that thread is the link's receive task and stalling it
-    makes Zenoh close the link and lose what is in flight (see `po4ao.common.bus`). A sample from a
+    makes Zenoh close the link and lose what is in flight (see `po4ao.common.transport.bus`). A sample from a
     'latest' (DROP) publisher into a full fifo is dropped instead (counted in `dropped`), as Zenoh's
     congestion control would. `size` is thus the backlog a healthy reader never exceeds.
 

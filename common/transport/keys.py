@@ -54,11 +54,11 @@ def check_zid(zid: object) -> str:
 class Keys:
     """The key expressions of one loop."""
 
-    __slots__ = ("loop", "root", "obs", "cmd", "replay", "policy", "policy_latest", "calibration",
+    __slots__ = ("loop_name", "root", "obs", "cmd", "replay", "policy", "policy_latest", "calibration",
                  "science", "alive_all", "everything")
 
     def __init__(self, loop: str) -> None:
-        self.loop = check_loop(loop)
+        self.loop_name = check_loop(loop)
         r = self.root = f"{PREFIX}/{loop}"
         self.obs = f"{r}/plant/obs"
         """Plant -> actor: one Obs per frame."""
@@ -107,4 +107,4 @@ class Keys:
         return key[len(base) + 1:] if key.startswith(base + "/") else None
 
     def __repr__(self) -> str:
-        return f"Keys({self.loop!r})"
+        return f"Keys({self.loop_name!r})"

@@ -1,7 +1,7 @@
 """CPU placement of a service process: pin it to one core, ask for a real-time scheduling class,
 keep torch to one thread.
 
-Shared by the actor (`po4ao.actor.pinning`) and the learner (when it trains on the CPU), so the
+Shared by the actor (`po4ao.actor.placement`) and the learner (when it trains on the CPU), so the
 learner never imports the actor.
 """
 

@@ -1,0 +1,1 @@
+"""The scenario presets, as TOML files (read by `po4ao.common.config`)."""
