@@ -17,13 +17,15 @@ from typing import Any
 import numpy as np
 import torch
 
+from po4ao.common.control.integrator import integrator_action
 from po4ao.common.control.networks import Policy, load_policy, same_architecture
 
 from .fastpolicy import FastPolicy, PackedPolicy
 
 
 class IntegratorController:
-    """a_t = -g o_t (the leak is applied by the runner: v_t = leak v_(t-1) + a_t)."""
+    """The integrator's action a_t = -g o_t (`po4ao.common.control.integrator`; the runner applies
+    the leaky command law v_t = clip(leak v_(t-1) + a_t))."""
 
     name = "integrator"
 
@@ -31,7 +33,7 @@ class IntegratorController:
         self.gain = gain
 
     def step(self, obs: np.ndarray) -> np.ndarray:
-        return -self.gain * obs
+        return integrator_action(obs, self.gain)
 
 
 class PO4AOController:

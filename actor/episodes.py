@@ -10,18 +10,23 @@
   rest of the episode (recording goes on: those frames teach the model), and that policy version is
   not tried again: the policy comes back with the next newer version (the learner publishes one
   every cycle, trained on the episode that tripped the guard);
-- every episode becomes one record (obs, applied actions), shipped by the service as a ReplayChunk.
+- every episode becomes one `ReplayChunk` (obs, applied actions, warm-up, policy version): the
+  record is the message, its envelope (loop, session, seq) left for the `ReplaySender` to stamp.
+
+It implements `po4ao.actor.runner.Runner` in full; the command law v_t = clip(leak v_(t-1) + a_t)
+is the integrator's (`po4ao.common.control.integrator.leaky_command`), whoever gives a_t.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from po4ao.common.config import Config
+from po4ao.common.control.integrator import leaky_command
 from po4ao.common.control.networks import make_arch, modal_filter, same_architecture
+from po4ao.common.transport.messages import ReplayChunk
 
 from .controllers import IntegratorController, PO4AOController
 
@@ -29,19 +34,9 @@ FULL_STROKE = 2.0
 """Commands span [-1, 1]."""
 
 
-@dataclass
-class EpisodeRecord:
-    episode: int
-    first_frame: int
-    obs: np.ndarray
-    actions: np.ndarray
-    warmup: bool
-    policy_version: int
-    guard_fired: bool
-    controller: str
-
-
 class EpisodeRunner:
+    """PO4AO's runner (a `po4ao.actor.runner.Runner`): warm-up, policy, guard, one ReplayChunk per episode."""
+
     def __init__(self, cfg: Config, mask: np.ndarray, modal_basis: np.ndarray, n_controlled: int):
         hp = cfg.po4ao
         self.hp = hp
@@ -61,12 +56,13 @@ class EpisodeRunner:
         self._t = 0
         self._first_frame = 0
         self._pending: tuple[Any, int] | None = None  # (prepared policy, version)
-        self._finished: EpisodeRecord | None = None
+        self._finished: ReplayChunk | None = None
         self.guard_events = 0
+        """Times the divergence guard fired [-]."""
         self.suspended_version = 0
+        """The policy version the guard took out of the loop (0: none): it waits for a newer one."""
         self.guard_reason = ""
         """Why the guard last fired (for the service's log)."""
-        """The policy version the guard took out of the loop (0: none): it waits for a newer one."""
         self.reference_power: float | None = None
         self._start_episode()
 
@@ -118,8 +114,7 @@ class EpisodeRunner:
             a = self.integrator.step(obs)
             if self._sigma > 0:
                 a = a + self.filter @ (self._sigma * self.rng.standard_normal(self.n_act))
-        v = self.leak * self.command + a
-        np.clip(v, -1.0, 1.0, out=v)
+        v = leaky_command(self.command, a, self.leak)
         applied = v - self.leak * self.command  # what the DM will really do (after the clamp)
         self.command = v
         self.po4ao.push_action(applied)
@@ -149,11 +144,9 @@ class EpisodeRunner:
         warm = self.phase == "warmup"
         if warm and self.episode == self.hp.warmup_episodes - 1:
             self.reference_power = float(np.mean(self._obs.astype(float) ** 2))  # the last, quietest warm-up episode
-        self._finished = EpisodeRecord(
-            episode=self.episode, first_frame=self._first_frame, obs=self._obs.copy(), actions=self._act.copy(),
-            warmup=warm, policy_version=self.po4ao.version if self._use_policy else 0,
-            guard_fired=self._guarded, controller=self.po4ao.name if self._use_policy else self.integrator.name,
-        )
+        self._finished = ReplayChunk(  # the envelope is the sender's to stamp: an unstamped one cannot be encoded
+            loop="", episode=self.episode, first_frame=self._first_frame, obs=self._obs.copy(), actions=self._act.copy(),
+            warmup=warm, policy_version=self.po4ao.version if self._use_policy else 0)
         self.episode += 1
         self._first_frame = self.frame
         self._start_episode()
@@ -169,7 +162,8 @@ class EpisodeRunner:
             return self.po4ao.prepare_next()
         return False
 
-    def take_finished(self) -> EpisodeRecord | None:
+    def take_finished(self) -> ReplayChunk | None:
+        """The episode the last step closed (once), or None."""
         rec, self._finished = self._finished, None
         return rec
 

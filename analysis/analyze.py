@@ -43,8 +43,7 @@ from po4ao.common import metrics
 
 from . import control_law as cl
 from . import figures
-from .compare import check_same_turbulence, is_integrator, jsonable
-from .report import _ordered
+from .compare import check_same_turbulence, is_integrator, jsonable, table_order
 from .telemetry_metrics import Telemetry, controller_metrics, load, modal_psd
 
 log = logging.getLogger("po4ao.analysis")
@@ -165,7 +164,7 @@ def analyze(telemetry: Mapping[str, str | Path | Telemetry], out_dir: str | Path
     runs = {k: v if isinstance(v, Telemetry) else load(v) for k, v in telemetry.items()}
     if not runs:
         raise UsageError("no telemetry to analyze")
-    runs = _ordered(runs, reference, candidate)
+    runs = table_order(runs, reference, candidate)
     labels = list(runs)
     ref = pick_reference(labels, reference)
     rel_to = candidate if candidate in runs else ref

@@ -34,6 +34,13 @@ def is_integrator(label: str) -> bool:
     return label == "integrator" or label.startswith("integrator-")
 
 
+def table_order(runs: dict[str, Telemetry], reference: str, candidate: str) -> dict[str, Telemetry]:
+    """Candidate first, then the reference, then the scan, then anything else (the paper's table order)."""
+    def rank(k: str) -> tuple[int, str]:
+        return (0 if k == candidate else 1 if k == reference else 2 if is_integrator(k) else 3, k)
+    return {k: runs[k] for k in sorted(runs, key=rank)}
+
+
 def load_all(telemetry: Mapping[str, str | Path | Telemetry]) -> dict[str, Telemetry]:
     """Load every path of {label: path or Telemetry} (already-loaded ones pass through)."""
     return {k: v if isinstance(v, Telemetry) else load(v) for k, v in telemetry.items()}

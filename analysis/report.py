@@ -9,7 +9,7 @@ from typing import Any
 
 from . import control_law as cl
 from . import figures
-from .compare import compare, is_integrator, jsonable, load_all
+from .compare import compare, jsonable, load_all, table_order
 from .telemetry_metrics import Telemetry
 
 log = logging.getLogger("po4ao.analysis")
@@ -45,7 +45,7 @@ def write_report(run_dir: str | Path, telemetry: Mapping[str, str | Path | Telem
     """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    runs = _ordered(load_all(telemetry), reference, candidate)
+    runs = table_order(load_all(telemetry), reference, candidate)
     summary = compare(runs, reference, candidate)
     fig_dir = run_dir / FIGURES_DIR
     per = summary["controllers"]
@@ -116,13 +116,6 @@ def write_report(run_dir: str | Path, telemetry: Mapping[str, str | Path | Telem
     (run_dir / "report.md").write_text(_markdown(summary, first, meta or {}, captions, reference, candidate))
     log.info("report written to %s (%d figures)", run_dir / "report.md", len(written))
     return summary
-
-
-def _ordered(runs: dict[str, Telemetry], reference: str, candidate: str) -> dict[str, Telemetry]:
-    """Candidate first, then the reference, then the scan, then anything else (the paper's table order)."""
-    def rank(k: str) -> tuple[int, str]:
-        return (0 if k == candidate else 1 if k == reference else 2 if is_integrator(k) else 3, k)
-    return {k: runs[k] for k in sorted(runs, key=rank)}
 
 
 def _fmt(x: Any, spec: str, scale: float = 1.0) -> str:

@@ -1,4 +1,4 @@
-"""The realtime loop at 1 kHz with the learner training beside it (issue 7).
+"""The realtime loop at 1 kHz with the learner training beside it.
 
     .venv/bin/python benchmarks/realtime_loop.py [--hz 1000] [--seconds 60] [--configs 16x32 64x64] [--out DIR]
 
@@ -41,7 +41,10 @@ from pathlib import Path
 from machine import cpu_name
 
 from po4ao.common import config
+from po4ao.actor.options import ActorOptions
 from po4ao.compose.children import Children
+from po4ao.learner.options import LearnerOptions
+from po4ao.plant.options import PlantOptions
 from po4ao.compose.launch import Watch, new_loop_name, plant_endpoint, service_argv
 
 
@@ -75,15 +78,15 @@ def one_size(args, history: int, filters: int, out: Path) -> dict:
     cpus = sorted(os.sched_getaffinity(0))
     actor_cpu, plant_cpu = cpus[0], cpus[min(1, len(cpus) - 1)]
     learner_cpu = cpus[2] if len(cpus) >= 3 else plant_cpu
-    rt = ["--rt-priority", "20"] if fifo_permitted() else []
+    rt = 20 if fifo_permitted() else None
     loop, ep = new_loop_name("rt"), plant_endpoint()
     with Children() as children, Watch(loop, [ep]) as watch:
-        children.start("plant", service_argv("plant", cfg_path, loop, ep, [], extra=[
-            "--no-progress", "--summary-json", str(out / "plant.json"), *rt]), out / "plant.log", cpu=plant_cpu)
-        children.start("learner", service_argv("learner", cfg_path, loop, None, [ep], extra=[
-            "--device", "cpu", "--cpu", str(learner_cpu), "--summary-json", str(out / "learner.json")]), out / "learner.log")
-        children.start("actor", service_argv("actor", cfg_path, loop, None, [ep], extra=[
-            "--cpu", str(actor_cpu), "--wait-learner", "120", "--summary-json", str(out / "actor.json")]), out / "actor.log")
+        children.start("plant", service_argv("plant", cfg_path, loop, ep, [], PlantOptions(
+            progress=False, summary_json=out / "plant.json", rt_priority=rt)), out / "plant.log", cpu=plant_cpu)
+        children.start("learner", service_argv("learner", cfg_path, loop, None, [ep], LearnerOptions(
+            device="cpu", cpu=learner_cpu, summary_json=out / "learner.json")), out / "learner.log")
+        children.start("actor", service_argv("actor", cfg_path, loop, None, [ep], ActorOptions(
+            cpu=actor_cpu, wait_learner=120, summary_json=out / "actor.json")), out / "actor.log")
         watch.wait_alive(("plant", "actor", "learner"), children, threading.Event(), 180)
 
         def policy_in_loop() -> bool:

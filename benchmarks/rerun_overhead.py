@@ -1,4 +1,4 @@
-"""The actor's obs -> cmd latency with rerun on and off, interleaved, in one run (issue 5).
+"""The actor's obs -> cmd latency with rerun on and off, interleaved, in one run.
 
     .venv/bin/python benchmarks/rerun_overhead.py [--scenario nominal] [--episodes 20] [--repeats 3]
 

@@ -1,4 +1,4 @@
-"""Soak: the three services for a long lockstep run at the highest rate, with training (issue 6).
+"""Soak: the three services for a long lockstep run at the highest rate, with training.
 
     .venv/bin/python benchmarks/soak.py [--minutes 30] [--scenario nominal] [--settle-minutes 10] [--out DIR]
 
@@ -33,6 +33,9 @@ from machine import cpu_name
 
 from po4ao.common import config
 from po4ao.compose.children import Children
+from po4ao.actor.options import ActorOptions  # noqa: E402
+from po4ao.learner.options import LearnerOptions  # noqa: E402
+from po4ao.plant.options import PlantOptions  # noqa: E402
 from po4ao.compose.launch import Watch, core_plan, new_loop_name, plant_endpoint, start_services
 
 
@@ -58,10 +61,11 @@ def main() -> int:
     samples: list[dict] = []
     t0 = time.monotonic()
     with Children() as children, Watch(loop, [ep]) as watch:
-        start_services(children, controller="po4ao", config_path=out / "config.toml", loop=loop, endpoint=ep, connect=[],
-                       logs=out, label="soak", cores=core_plan(), wait_s=180,
-                       plant=["--summary-json", str(out / "plant.json")], actor=["--summary-json", str(out / "actor.json")],
-                       learner=["--device", "cpu", "--summary-json", str(out / "learner.json")])
+        start_services(children, config_path=out / "config.toml", loop=loop, endpoint=ep, connect=[],
+                       logs=out, label="soak", cores=core_plan(),
+                       plant=PlantOptions(wait_actor=180, summary_json=out / "plant.json"),
+                       actor=ActorOptions(wait_plant=180, wait_learner=180, summary_json=out / "actor.json"),
+                       learner=LearnerOptions(device="cpu", wait_plant=180, summary_json=out / "learner.json"))
         watch.wait_alive(("plant", "actor", "learner"), children, threading.Event(), 180)
         t0 = time.monotonic()
         while (elapsed := time.monotonic() - t0) < args.minutes * 60:

@@ -6,7 +6,8 @@ the loop name) and `--rerun-root` (an entity-path prefix, e.g. the controller of
 phase). A `Recorder` is the service's own `RecordingStream` (never rerun's global one); when off,
 every call returns at once.
 
-Cost rules (DESIGN.md 9: ~20 us a scalar log, 70-160 us a 17x17 image): nothing is logged per frame.
+Cost rules (measured with rerun-sdk 0.41 on a 2-vCPU Xeon: ~20 us a scalar log, 70-160 us a 17x17
+image, more from a background thread): nothing is logged per frame.
 Per-frame values go into a preallocated `ColumnBuffer` (a few array stores) and leave as columns
 (`send_columns`) every few hundred frames; images are decimated. The actor sends its columns from a
 background thread, between episodes.

@@ -3,6 +3,7 @@ bus session that watches the services' liveliness tokens and status messages."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 import time
@@ -14,6 +15,11 @@ from po4ao.common.transport.bus import Bus, endpoint, free_port
 from po4ao.common.config import BusConfig
 from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.messages import MessageError, Status, decode
+
+from po4ao.actor.options import ActorOptions
+from po4ao.common.service.options import to_argv
+from po4ao.learner.options import LearnerOptions
+from po4ao.plant.options import PlantOptions
 
 from .children import ChildFailed, Children, console_script
 
@@ -44,8 +50,8 @@ def core_plan() -> dict[str, Any]:
 
 
 def service_argv(service: str, config_path: Path, loop: str, listen: str | None, connect: list[str],
-                 extra: list[str] = (), sets: list[str] = ()) -> list[str]:
-    """The command line of one service on the run's effective config file."""
+                 opts: Any = None, sets: list[str] = ()) -> list[str]:
+    """The command line of one service on the run's effective config file, with its options object."""
     argv = [console_script(f"po4ao-{service}"), "--scenario", str(config_path), "--loop", loop]
     for s in sets:
         argv += ["--set", s]
@@ -53,36 +59,30 @@ def service_argv(service: str, config_path: Path, loop: str, listen: str | None,
         argv += ["--listen", listen]
     for ep in connect:
         argv += ["--connect", ep]
-    return argv + list(extra)
+    return argv + (to_argv(opts) if opts is not None else [])
 
 
-def start_services(children: Children, *, controller: str, config_path: Path, loop: str, endpoint: str,
-                   connect: list[str], logs: Path, label: str, cores: dict[str, int | None], wait_s: float,
-                   sets: list[str] = (), plant: list[str] = (), actor: list[str] = (), learner: list[str] = (),
+def start_services(children: Children, *, config_path: Path, loop: str, endpoint: str, connect: list[str], logs: Path,
+                   label: str, cores: dict[str, int | None], plant: PlantOptions, actor: ActorOptions,
+                   learner: LearnerOptions | None = None, sets: list[str] = (),
                    rerun: Callable[[str], list[str]] = lambda service: []) -> tuple[str, ...]:
-    """Start the plant (listening on `endpoint`), the learner (controller 'po4ao' only) and the actor
-    (connecting to it and to `connect`), each with its extra arguments and `rerun(service)`'s; returns
-    the services started.
-    The actor waits for the plant's calibration and, with PO4AO, for the learner; the lockstep plant
-    waits for the actor before frame 0."""
+    """Start the plant (listening on `endpoint`), the learner (when `learner` is given: PO4AO) and the
+    actor (connecting to the plant and to `connect`), each with its options and `rerun(service)`'s
+    flags; the cores come from `cores` (`core_plan`). Returns the services started.
+    The actor waits for the plant's calibration and, with a learner, for the learner; the lockstep
+    plant waits for the actor before frame 0."""
     everyone = [endpoint, *connect]
-    children.start("plant", service_argv("plant", config_path, loop, endpoint, connect, sets=sets,
-                                         extra=["--wait-actor", str(wait_s), "--no-progress", *rerun("plant"), *plant]),
+    plant = dataclasses.replace(plant, progress=False)
+    children.start("plant", service_argv("plant", config_path, loop, endpoint, connect, plant, sets) + rerun("plant"),
                    logs / f"plant-{label}.log", cpu=cores["plant"])
     started: tuple[str, ...] = ("plant", "actor")
-    if controller == "po4ao":
+    if learner is not None:
         started += ("learner",)
-        pin = ["--cpu", str(cores["learner"])] if cores["learner"] is not None else []
-        children.start("learner", service_argv("learner", config_path, loop, None, everyone, sets=sets,
-                                               extra=["--wait-plant", str(wait_s), *pin, *rerun("learner"), *learner]),
+        learner = dataclasses.replace(learner, cpu=cores["learner"])
+        children.start("learner", service_argv("learner", config_path, loop, None, everyone, learner, sets) + rerun("learner"),
                        logs / f"learner-{label}.log")
-    pin = ["--cpu", str(cores["actor"])] if cores["actor"] is not None else []
-    if not cores.get("actor_realtime", True):
-        pin.append("--no-realtime")
-    wait_learner = ["--wait-learner", str(wait_s)] if controller == "po4ao" else []
-    children.start("actor", service_argv("actor", config_path, loop, None, everyone, sets=sets,
-                                         extra=["--controller", controller, "--wait-plant", str(wait_s), *wait_learner, *pin,
-                                                *rerun("actor"), *actor]),
+    actor = dataclasses.replace(actor, cpu=cores["actor"], realtime=actor.realtime and cores.get("actor_realtime", True))
+    children.start("actor", service_argv("actor", config_path, loop, None, everyone, actor, sets) + rerun("actor"),
                    logs / f"actor-{label}.log")
     return started
 

@@ -36,6 +36,11 @@ from po4ao.common.service import cli
 from po4ao.common import config as config_mod
 from po4ao.common.rerun_log import Fleet, RerunTarget, parse_target
 
+from po4ao.actor.options import ActorOptions
+from po4ao.common.service.options import add_options, options_from_args
+from po4ao.learner.options import LearnerOptions
+from po4ao.plant.options import PlantOptions
+
 from .children import ChildFailed, Children, describe_exit
 from .launch import Watch, core_plan, new_loop_name, plant_endpoint, start_services
 
@@ -145,14 +150,16 @@ class Experiment:
         with Children() as children, Watch(loop, connect) as watch:
             svc = out / "services"
             wanted = start_services(
-                children, controller=ph.controller, config_path=out / "config.toml", loop=loop, endpoint=ep,
-                connect=self.opts.connect, logs=out / "logs", label=ph.label, cores=self.cores,
-                wait_s=self.opts.start_timeout_s, sets=sets,
-                plant=["--frames", str(self.frames), "--stats-from", str(self.eval_from),
-                       "--telemetry", str(self.telemetry_path(ph.label)), "--summary-json", str(svc / f"plant-{ph.label}.json")],
-                actor=["--summary-json", str(svc / f"actor-{ph.label}.json")],
-                learner=["--device", self.opts.learner_device, "--summary-json", str(svc / f"learner-{ph.label}.json"),
-                         "--checkpoint", str(svc / f"learner-{ph.label}.ckpt")],
+                children, config_path=out / "config.toml", loop=loop, endpoint=ep, connect=self.opts.connect,
+                logs=out / "logs", label=ph.label, cores=self.cores, sets=sets,
+                plant=PlantOptions(frames=self.frames, stats_from=self.eval_from, wait_actor=self.opts.start_timeout_s,
+                                   telemetry=self.telemetry_path(ph.label), summary_json=svc / f"plant-{ph.label}.json"),
+                actor=ActorOptions(controller=ph.controller, wait_plant=self.opts.start_timeout_s,
+                                   wait_learner=self.opts.start_timeout_s if ph.controller == "po4ao" else 0.0,
+                                   summary_json=svc / f"actor-{ph.label}.json"),
+                learner=LearnerOptions(device=self.opts.learner_device, wait_plant=self.opts.start_timeout_s,
+                                       summary_json=svc / f"learner-{ph.label}.json",
+                                       checkpoint=svc / f"learner-{ph.label}.ckpt") if ph.controller == "po4ao" else None,
                 rerun=lambda service: self.fleet.argv(service, ph.label))
             plant = children.running[0]
             rec["children"] = {c.name: {"pid": c.pid, "argv": c.argv} for c in children.running}
@@ -245,36 +252,6 @@ class Experiment:
 
 # ---------------------------------------------------------------------------------------------
 # Command line
-
-
-def add_options(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
-    """One --flag per field of the options dataclass `cls`, its docstring as the help."""
-    docs = config_mod.field_docs(cls)
-    g = parser.add_argument_group(cls.__name__.removesuffix("Options").lower() or "options", cls.__doc__)
-    for f in dataclasses.fields(cls):
-        if f.name in skip:
-            continue
-        flag = "--" + f.name.replace("_", "-")
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
-        help_ = docs.get(f.name, "")
-        if isinstance(default, bool):
-            g.add_argument(flag, action=argparse.BooleanOptionalAction if default else "store_true", default=default, help=help_)
-        elif isinstance(default, list):
-            elem = float if f.type in ("list[float]",) else str
-            g.add_argument(flag, type=elem, action="append", default=None, metavar="VALUE", help=f"{help_} Repeatable.")
-        else:
-            metavar = {int: "N", float: "X"}.get(type(default), "VALUE")
-            g.add_argument(flag, type=type(default), default=default, metavar=metavar,
-                           help=f"{help_} (default: {default!r})" if default != "" else help_)
-
-
-def options_from_args(args: argparse.Namespace, cls: type) -> Any:
-    values = {}
-    for f in dataclasses.fields(cls):
-        if hasattr(args, f.name):
-            v = getattr(args, f.name)
-            values[f.name] = v if v is not None else (f.default_factory() if f.default is dataclasses.MISSING else f.default)  # type: ignore[misc]
-    return cls(**values)
 
 
 def build_parser() -> argparse.ArgumentParser:

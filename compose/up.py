@@ -24,7 +24,10 @@ from po4ao.common.rerun_log import Fleet, parse_target
 
 from .children import ChildFailed, Children
 from .launch import Watch, core_plan, start_services
-from .run import add_options, options_from_args
+from po4ao.actor.options import ActorOptions
+from po4ao.common.service.options import add_options, options_from_args
+from po4ao.learner.options import LearnerOptions
+from po4ao.plant.options import PlantOptions
 
 log = logging.getLogger("po4ao.compose")
 
@@ -33,7 +36,7 @@ log = logging.getLogger("po4ao.compose")
 class UpOptions:
     """`po4ao up`: the three services on loopback, until stopped."""
 
-    controller: str = "po4ao"
+    controller: str = field(default="po4ao", metadata={"choices": ("po4ao", "integrator")})
     """Controller in the loop: po4ao (warm-up, then the learned policy) or integrator (no learner)."""
     loop: str = "papyrus"
     """Loop name (keys under po4ao/<loop>/)."""
@@ -41,8 +44,6 @@ class UpOptions:
     """Endpoint the plant listens on; clients connect there."""
     connect: list[str] = field(default_factory=list)
     """Extra Zenoh endpoints every service connects to (e.g. a router)."""
-    realtime: bool = False
-    """Plant ticks on the wall clock (drops frames a late actor misses); default: lockstep paced to loop_hz."""
     telemetry: bool = False
     """Write the plant's telemetry into the output folder (grows without bound: for bounded sessions)."""
     learner_device: str = "auto"
@@ -76,11 +77,8 @@ def main(argv: list[str] | None = None) -> int:
         return parsed
     args, cfg = parsed
     opts: UpOptions = options_from_args(args, UpOptions)
-    if opts.controller not in ("po4ao", "integrator"):
-        print(f"po4ao up: --controller must be po4ao or integrator, not {opts.controller!r}", file=sys.stderr)
-        return 2
-    cfg.plant.mode = "realtime" if opts.realtime else "lockstep"
-    cfg.plant.paced = not opts.realtime
+    if cfg.plant.mode == "lockstep" and not any(o.startswith("plant.paced") for o in args.overrides):
+        cfg.plant.paced = True  # live use: lockstep at loop_hz unless the config says otherwise
     try:
         rerun = parse_target(args.rerun, opts.loop)
     except ValueError as exc:
@@ -90,21 +88,22 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.toml").write_text(config_mod.to_toml(cfg))
     (out / "up.json").write_text(json.dumps({"options": dataclasses.asdict(opts), "command": ["po4ao", "up", *argv]}, indent=2) + "\n")
-    plant_extra = ["--summary-json", str(out / "plant.json")]
-    if opts.telemetry:
-        plant_extra += ["--telemetry", str(out / "telemetry.h5")]
     fleet = Fleet(rerun)
     if fleet.url:
         print(f"po4ao up: rerun recording {rerun.recording_id} at {fleet.url}", flush=True)
     with cli.stop_on_signals() as stop, Children() as children:
         try:
             with Watch(opts.loop, [opts.listen, *opts.connect]) as watch:
+                wait = opts.start_timeout_s
                 wanted = start_services(
-                    children, controller=opts.controller, config_path=out / "config.toml", loop=opts.loop,
-                    endpoint=opts.listen, connect=opts.connect, logs=out, label="up", cores=core_plan(),
-                    wait_s=opts.start_timeout_s, plant=plant_extra, actor=["--summary-json", str(out / "actor.json")],
-                    learner=["--device", opts.learner_device, "--summary-json", str(out / "learner.json"),
-                             "--checkpoint", str(out / "learner.ckpt")],
+                    children, config_path=out / "config.toml", loop=opts.loop, endpoint=opts.listen, connect=opts.connect,
+                    logs=out, label="up", cores=core_plan(),
+                    plant=PlantOptions(wait_actor=wait, summary_json=out / "plant.json",
+                                       telemetry=out / "telemetry.h5" if opts.telemetry else None),
+                    actor=ActorOptions(controller=opts.controller, wait_plant=wait, summary_json=out / "actor.json",
+                                       wait_learner=wait if opts.controller == "po4ao" else 0.0),
+                    learner=LearnerOptions(device=opts.learner_device, wait_plant=wait, summary_json=out / "learner.json",
+                                           checkpoint=out / "learner.ckpt") if opts.controller == "po4ao" else None,
                     rerun=lambda service: fleet.argv(service, ""))
                 if not watch.wait_alive(wanted, children, stop, opts.start_timeout_s):
                     print("po4ao up: interrupted while starting", file=sys.stderr)

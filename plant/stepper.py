@@ -1,7 +1,9 @@
-"""The plant's loop bookkeeping: step the AO system, record per-frame figures and telemetry, summarise.
+"""`SystemStepper`: steps the simulated AO system one frame at a time with the command it is given,
+records each frame's figures (and telemetry), and summarises the run.
 
 Shared by the standalone run (internal integrator, no bus) and the plant service (commands over the
-bus, internal integrator as safe mode), so both report the same numbers the same way.
+bus, internal integrator as safe mode), so both report the same numbers the same way. It knows
+nothing of buses or clocks: whoever drives it decides which command answers each frame.
 """
 
 from __future__ import annotations
@@ -28,7 +30,9 @@ ROW_KEYS = ("residual_nm", "open_loop_nm", "oracle_nm", "strehl", "n_saturated",
 
 
 class SystemStepper:
-    """Steps an `AOSystem`; keeps the figures of every frame and, when asked, writes telemetry.
+    """Steps an `AOSystem` frame by frame: `reset` gives frame 0, `advance(command)` records the
+    current frame with the command answering it and steps to the next; keeps the figures of every
+    frame (ROW_KEYS) and, when given a writer, the telemetry.
 
     The closed-loop statistics and the long-exposure PSF are taken from frame `stats_from` on:
     by default the second half of `frames` (when known), so the convergence is skipped; an
@@ -50,14 +54,19 @@ class SystemStepper:
         # Per-frame figures are kept as arrays only for a run of known length; the summary comes from
         # running sums over the statistics window, so an endless service holds constant memory.
         self._series = {k: np.zeros(frames) for k in ROW_KEYS} if frames is not None else None
-        self.last: dict[str, float] = {}
+        self.last_figures: dict[str, float] = {}
         """The figures of the last recorded frame (ROW_KEYS)."""
-        self._sums = dict.fromkeys(("n", "residual_nm", "open_loop_nm", "oracle_nm", "strehl", "safe_mode"), 0.0)
-        self._n = 0
+        self._window_sums = dict.fromkeys(("n", "residual_nm", "open_loop_nm", "oracle_nm", "strehl", "safe_mode"), 0.0)
+        """Running sums over the statistics window (squares for the rms figures)."""
+        self._recorded = 0
         self.safe_mode_frames = 0
+        """Frames recorded on the internal integrator's command [frames]."""
         self.current: Frame | None = None
-        self._next: Frame | None = None
-        self._products: tuple | None = None
+        """The frame awaiting its command."""
+        self._prefetched: Frame | None = None
+        """The next frame, measured ahead by `prefetch` (loop delay >= 2 frames)."""
+        self._prefetched_products: tuple | None = None
+        """The telemetry's products of `current`, taken before `prefetch` moved the system on."""
         self._t0 = time.perf_counter()
         if telemetry is not None:
             self._declare_telemetry(telemetry)
@@ -105,14 +114,14 @@ class SystemStepper:
         """Measure the next frame now, before the current frame's command is known (loop delay >= 2
         frames: the next frame does not depend on it); `advance` then only records and queues. The
         frames are the same as without. False when the delay does not allow it."""
-        if self._next is not None:
+        if self._prefetched is not None:
             return True
         if self.system.delay < 2:
             return False
-        self._products = self._frame_products(self.current)  # taken before the system moves on
+        self._prefetched_products = self._frame_products(self.current)  # taken before the system moves on
         if self.n_recorded + 1 == self.stats_from:
             self.system.science.reset()  # the long exposure covers the statistics window only
-        self._next = self.system.step_ahead()
+        self._prefetched = self.system.step_ahead()
         return True
 
     def advance(self, command: np.ndarray, safe_mode: bool = False, policy_version: int = 0) -> Frame:
@@ -124,9 +133,9 @@ class SystemStepper:
         if not safe_mode:
             self.integrator.reset(command)
         self._record(f, command, safe_mode, policy_version)
-        if self._next is not None:
+        if self._prefetched is not None:
             self.system.queue(command)
-            self.current, self._next = self._next, None
+            self.current, self._prefetched = self._prefetched, None
             return self.current
         if self.n_recorded == self.stats_from:
             self.system.science.reset()  # the long exposure covers the statistics window only
@@ -144,24 +153,24 @@ class SystemStepper:
         row = {"residual_nm": f.residual_nm, "open_loop_nm": f.open_loop_nm, "oracle_nm": f.oracle_nm,
                "strehl": f.strehl, "n_saturated": f.n_saturated, "safe_mode": safe_mode,
                "policy_version": 0 if safe_mode else policy_version}
-        self.last = row
-        if self._series is not None and self._n < len(self._series["residual_nm"]):
+        self.last_figures = row
+        if self._series is not None and self._recorded < len(self._series["residual_nm"]):
             for k, v in row.items():
-                self._series[k][self._n] = v
-        if self._n >= self.stats_from:
-            sums = self._sums
+                self._series[k][self._recorded] = v
+        if self._recorded >= self.stats_from:
+            sums = self._window_sums
             sums["n"] += 1
             for k in ("residual_nm", "open_loop_nm", "oracle_nm"):
                 sums[k] += row[k] * row[k]
             sums["strehl"] += row["strehl"]
             sums["safe_mode"] += safe_mode
-        self._n += 1
+        self._recorded += 1
         self.safe_mode_frames += safe_mode
         if self.telemetry is not None:
             tm = self._tm
             for k, v in {**row, "frame": f.frame, "obs": f.obs, "command": command}.items():
                 tm[k].append(v)
-            products, self._products = self._products or self._frame_products(f), None
+            products, self._prefetched_products = self._prefetched_products or self._frame_products(f), None
             modes, psf = products
             tm["residual_modes_nm"].append(modes)
             if psf is not None:
@@ -172,15 +181,16 @@ class SystemStepper:
         """One figure per recorded frame (ROW_KEYS; runs of known length only)."""
         if self._series is None:
             raise ValueError("per-frame series are kept only for runs of known length (frames=...)")
-        return self._series[name][: self._n]
+        return self._series[name][: self._recorded]
 
     @property
     def n_recorded(self) -> int:
-        return self._n
+        """Frames recorded so far (each with the command that answered it) [frames]."""
+        return self._recorded
 
     def summary(self) -> dict[str, Any]:
         """Figures of the run so far (closed-loop statistics from frame `stats_from` on)."""
-        sums, m = self._sums, self._sums["n"]
+        sums, m = self._window_sums, self._window_sums["n"]
 
         def rms(k: str) -> float:
             return float(np.sqrt(sums[k] / m)) if m else float("nan")
@@ -237,16 +247,16 @@ def run_standalone(
     """Closed loop on the plant's internal integrator, no bus: `frames` frames from reset (or until `stop`)."""
     from tqdm import tqdm
 
-    loop = SystemStepper(AOSystem(cfg), frames=frames, telemetry=telemetry, stats_from=stats_from)
-    loop.reset()
+    stepper = SystemStepper(AOSystem(cfg), frames=frames, telemetry=telemetry, stats_from=stats_from)
+    stepper.reset()
     with tqdm(total=frames, desc=f"{cfg.name} closed loop", unit="frame", disable=not progress, mininterval=0.5) as bar:
         for i in range(frames):
             if stop is not None and stop.is_set():
                 log.warning("interrupted after %d frames", i)
                 break
-            loop.advance(loop.internal_command())
+            stepper.advance(stepper.internal_command())
             if i % 256 == 255:
                 bar.update(256)
-                bar.set_postfix(residual_nm=f"{loop.current.residual_nm:.0f}", refresh=False)
-        bar.update(loop.n_recorded - bar.n)
-    return loop.finish()
+                bar.set_postfix(residual_nm=f"{stepper.current.residual_nm:.0f}", refresh=False)
+        bar.update(stepper.n_recorded - bar.n)
+    return stepper.finish()

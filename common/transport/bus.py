@@ -32,12 +32,14 @@ fifo is dropped (counted in `dropped`).
 Queries and liveliness are answered from what the session knows: `get` / `alive` return at once
 (empty) when no matching queryable / token has been declared to it yet, e.g. just after
 connecting. Callers that need an answer retry (or `wait_alive` first).
+Routes likewise: a put right after a publisher or a remote subscriber is declared may find no
+route yet; `Publisher.wait_matched(timeout_s)` waits for Zenoh's matching status (a subscriber
+matches the key).
 
-Sample.source: Zenoh carries the publisher's id only when the publisher attaches a `SourceInfo`
-(zenoh 1.x marks it unstable). Every `Publisher` made here does (~2 us per put), so
-`Sample.source` is the publishing session's zid as a hex string; it is None for foreign publishers.
+Only stable zenoh-python APIs are used: no `SourceInfo` (unstable in zenoh 1.x). A sender names
+itself in the message envelope (`session`, see `messages.Message`), not in Zenoh's sample metadata.
 
-Network setup (DESIGN.md section 9): multicast scouting off; with no endpoints given the plant
+Network setup (measured with zenoh 1.x; docs/operations.md): multicast scouting off; with no endpoints given the plant
 listens on `DEFAULT_ENDPOINT` and every other role connects to it; connecting peers also listen on
 an ephemeral loopback port so that gossip (left on) links actor and learner directly: Zenoh peers
 do not relay for each other. Connection attempts retry forever (an actor started before the plant
@@ -47,7 +49,6 @@ waits for it); the link lease is 1 s so a hung process's liveliness token goes w
 from __future__ import annotations
 
 import atexit
-import itertools
 import json
 import logging
 import socket
@@ -229,24 +230,12 @@ def endpoint(port: int, host: str = "127.0.0.1") -> str:
     return f"tcp/[{host}]:{port}" if ":" in host else f"tcp/{host}:{port}"
 
 
-try:  # SourceInfo is unstable in zenoh-python 1.x: use it where it exists
-    _SourceInfo = zenoh.SourceInfo
-except AttributeError:  # pragma: no cover
-    _SourceInfo = None
-
 _BLOCK = zenoh.CongestionControl.BLOCK
 _PUT = zenoh.SampleKind.PUT
 
 
 def _to_sample(s: "zenoh.Sample") -> Sample:
-    source = None
-    try:
-        si = s.source_info
-        if si is not None:
-            source = str(si.source_id.zid)
-    except AttributeError:  # pragma: no cover - no source_info in this zenoh build
-        pass
-    return Sample(s.payload.to_bytes(), str(s.key_expr), source, time.perf_counter_ns())
+    return Sample(s.payload.to_bytes(), str(s.key_expr), time.perf_counter_ns())
 
 
 def _as_bytes(payload: Any) -> bytes | bytearray:
@@ -298,7 +287,7 @@ class Bus(HandleOwner):
 
     @property
     def zid(self) -> str:
-        """This session's Zenoh id (hex string), as seen in `Sample.source`."""
+        """This session's Zenoh id: `str(session.zid())`, lowercase hex; what its messages' `session` holds."""
         return self._zid
 
 
@@ -344,22 +333,19 @@ class Bus(HandleOwner):
             zpub = self._session.declare_publisher(
                 key, priority=zenoh.Priority.DATA, congestion_control=zenoh.CongestionControl.BLOCK)
         put = zpub.put
-        put_fn: Callable[[bytes], None]
-        try:
-            pid = zpub.id if _SourceInfo is not None else None
-        except Exception:  # noqa: BLE001 - unstable API absent
-            pid = None
-        if pid is not None:
-            sn = itertools.count(1)
-            source_info = _SourceInfo
 
-            def put_fn(payload: bytes) -> None:
-                put(_as_bytes(payload), source_info=source_info(pid, next(sn)))
-        else:  # pragma: no cover
-            def put_fn(payload: bytes) -> None:
-                put(_as_bytes(payload))
+        def put_fn(payload: bytes) -> None:
+            put(_as_bytes(payload))
 
-        return self._track(Publisher(key, kind, put_fn, zpub.undeclare))  # type: ignore[return-value]
+        def matched_fn(timeout_s: float) -> bool:
+            matched = threading.Event()
+            listener = zpub.declare_matching_listener(lambda status: matched.set() if status.matching else None)
+            try:  # the status after the listener exists: a match in between is not missed
+                return zpub.matching_status.matching or matched.wait(timeout_s)
+            finally:
+                listener.undeclare()
+
+        return self._track(Publisher(key, kind, put_fn, zpub.undeclare, matched_fn))  # type: ignore[return-value]
 
     def subscribe(self, key: str, *, kind: str, size: int | None = None) -> Subscription:
         """A buffered subscription on key expression `key` ('*', '**' allowed).

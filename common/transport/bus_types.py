@@ -46,11 +46,6 @@ class Sample:
     """The published bytes."""
     key: str
     """The concrete key it was published on."""
-    source: str | None = None
-    """Zenoh id (hex string) of the publishing session, or None when the publisher did not say.
-
-    Zenoh only carries it when the publisher attaches a `SourceInfo`; every `Publisher` of our
-    `Bus` does, so None only comes from foreign publishers (e.g. `z_put`)."""
     t_ns: int = field(default=0, compare=False)
     """`time.perf_counter_ns()` when the bus received it (before any queue) [ns]: a reader that
     takes it later (the plant after measuring the next frame) still times its arrival."""
@@ -107,12 +102,23 @@ class Handle:
 
 
 class Publisher(Handle):
-    """Publishes on one concrete key. `put(payload)`; `close()` undeclares."""
+    """Publishes on one concrete key. `put(payload)`; `wait_matched(timeout_s)`; `close()` undeclares."""
 
-    def __init__(self, key: str, kind: str, put_fn: Callable[[bytes], None], close_fn: Callable[[], Any] | None = None):
+    def __init__(self, key: str, kind: str, put_fn: Callable[[bytes], None], close_fn: Callable[[], Any] | None = None,
+                 matched_fn: Callable[[float], bool] | None = None):
         super().__init__(close_fn, key=key)
         self.kind = kind
         self._put = put_fn
+        self._matched = matched_fn
+
+    def wait_matched(self, timeout_s: float) -> bool:
+        """Wait up to `timeout_s` [s] until at least one subscriber matches this key (Zenoh's
+        matching status: the route to it exists, so a put from now on reaches it); whether one
+        does. For a put that must not be lost to a route still being set up (a freshly declared
+        publisher or subscriber). With several subscribers, one matching says nothing of the others."""
+        if self._matched is None:
+            raise NotImplementedError("this publisher cannot tell whether a subscriber matches")
+        return self._matched(timeout_s)
 
     def put(self, payload: bytes) -> None:
         """Publish `payload` (bytes-like). 'reliable' publishers may block while the network is congested."""

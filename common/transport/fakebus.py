@@ -9,7 +9,8 @@ Same as `Bus`: publisher kinds ('latest' / 'reliable'), subscription kinds ('lat
 queryable answers, ok replies only, a raising handler is logged and skipped), liveliness tokens
 (several tokens on one key count once: the key appears with the first and goes with the last),
 `watch_liveliness` reporting existing tokens first, key expressions with '*' (one chunk) and '**'
-(any number of chunks), `Sample.source` = the publishing bus's zid.
+(any number of chunks), `zid` a random lowercase hex id like a Zenoh session's,
+`Publisher.wait_matched` (true once a subscription on the network matches the key).
 
 Different from `Bus`, on purpose:
 - delivery is synchronous, in the publishing thread: when `put` returns, every matching
@@ -29,7 +30,7 @@ import threading
 import time
 import uuid
 import weakref
-from typing import Callable
+from typing import Any, Callable
 
 from po4ao.common.transport.bus_types import (
     HandleOwner,
@@ -56,8 +57,12 @@ log = logging.getLogger(__name__)
 class FakeNetwork:
     """The shared in-memory broker of a set of FakeBus instances."""
 
-    def __init__(self) -> None:
+    def __init__(self, clock: Any = None) -> None:
+        self.clock = clock if clock is not None else time
+        """The time base of the arrival stamps (`Sample.t_ns` = `clock.perf_counter_ns()`): `time`, or a
+        test's simulated clock (the one it hands the service under test)."""
         self._lock = threading.RLock()
+        self._subs_changed = threading.Condition(self._lock)
         self._ids = itertools.count(1)
         # id -> (key_expr, deliver(sample, reliable))
         self._subs: dict[int, tuple[str, Callable[[Sample, bool], None]]] = {}
@@ -70,6 +75,11 @@ class FakeNetwork:
         self._buses: weakref.WeakSet[FakeBus] = weakref.WeakSet()
         self.published = 0
         """Samples published on this network so far (all buses)."""
+        self.drop: Callable[[Sample], bool] | None = None
+        """A test's loss in transit: a publication it returns True for reaches no subscriber (counted
+        in `dropped`; queries and liveliness are not affected)."""
+        self.dropped = 0
+        """Publications `drop` took [-]."""
 
     # -- pub/sub --
 
@@ -77,7 +87,13 @@ class FakeNetwork:
         with self._lock:
             i = next(self._ids)
             self._subs[i] = (key_expr, deliver)
+            self._subs_changed.notify_all()
             return i
+
+    def _wait_matched(self, key: str, timeout_s: float) -> bool:
+        """Whether a subscription matches concrete `key`, waiting up to `timeout_s` [s] for one."""
+        with self._subs_changed:
+            return self._subs_changed.wait_for(lambda: any(includes(e, key) for e, _ in self._subs.values()), timeout_s)
 
     def _remove_sub(self, i: int) -> None:
         with self._lock:
@@ -86,6 +102,9 @@ class FakeNetwork:
     def _publish(self, sample: Sample, reliable: bool) -> None:
         with self._lock:
             self.published += 1
+            if self.drop is not None and self.drop(sample):
+                self.dropped += 1
+                return
             targets = [d for expr, d in self._subs.values() if includes(expr, sample.key)]
         for deliver in targets:
             deliver(sample, reliable)
@@ -169,7 +188,7 @@ class FakeBus(HandleOwner):
 
     @property
     def zid(self) -> str:
-        """This bus's id (hex string), as seen in `Sample.source`."""
+        """This bus's id (lowercase hex, like `Bus.zid`): what its services stamp in `session`."""
         return self._zid
 
 
@@ -200,12 +219,12 @@ class FakeBus(HandleOwner):
         check_key_expr(key, concrete=True)
         check_publisher_kind(kind)
         reliable = kind == "reliable"
-        net, zid = self.network, self._zid
+        net = self.network
 
         def put(payload: bytes) -> None:
-            net._publish(Sample(bytes(payload), key, zid, time.perf_counter_ns()), reliable)
+            net._publish(Sample(bytes(payload), key, net.clock.perf_counter_ns()), reliable)
 
-        return self._track(Publisher(key, kind, put))  # type: ignore[return-value]
+        return self._track(Publisher(key, kind, put, matched_fn=lambda timeout_s: net._wait_matched(key, timeout_s)))  # type: ignore[return-value]
 
     def subscribe(self, key: str, *, kind: str, size: int | None = None) -> Subscription:
         """A buffered subscription ('latest' ring of `size`=8, or 'fifo' of `size`=1024)."""

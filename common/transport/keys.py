@@ -97,6 +97,21 @@ class Keys:
         ASCII digits), for a learner that missed it (a link that expired drops what was in flight)."""
         return f"{self.replay}/resend/{check_zid(zid)}"
 
+    def replay_head(self, zid: str) -> str:
+        """Queryable of one actor session: `ReplayHead`, how many replay chunks it has shipped (a
+        learner finds a chunk lost after the newest it received from it)."""
+        return f"{self.replay}/head/{check_zid(zid)}"
+
+    def policy_held(self, zid: str) -> str:
+        """Queryable of one actor session: `PolicyHeld`, the newest policy version it took (a
+        learner numbers its versions after it)."""
+        return f"{self.root}/actor/policy/held/{check_zid(zid)}"
+
+    @property
+    def policy_held_all(self) -> str:
+        """Every actor session's `policy_held` queryable."""
+        return f"{self.root}/actor/policy/held/*"
+
     def alive_any(self, service: str) -> str:
         """Key expression matching a service's token with or without an instance id."""
         return f"{self.alive(service)}/**"

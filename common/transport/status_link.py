@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from typing import Any, Callable
 
 from po4ao.common.transport.keys import Keys
-from po4ao.common.transport.messages import MessageError, Status, encode
+from po4ao.common.transport.messages import MessageError, Status, decode, encode
 
 log = logging.getLogger(__name__)
 
@@ -27,6 +28,7 @@ class StatusPublisher:
     def __init__(self, bus: Any, keys: Keys, service: str, snapshot: Callable[[], tuple[str, dict, str]],
                  period_s: float = 1.0):
         self.keys, self.service, self.snapshot, self.period_s = keys, service, snapshot, period_s
+        self._session = bus.zid
         self._pub = bus.publisher(keys.status(service), kind="reliable")
         self._seq = 0
         self._lock = threading.Lock()
@@ -41,7 +43,7 @@ class StatusPublisher:
         """Publish one status now (thread-safe)."""
         state, counters, message = self.snapshot()
         with self._lock:
-            msg = Status(loop=self.keys.loop_name, seq=self._seq, service=self.service, state=state,
+            msg = Status(loop=self.keys.loop_name, session=self._session, seq=self._seq, service=self.service, state=state,
                          counters=counters, message=message)
             try:
                 self._pub.put(encode(msg))
@@ -67,3 +69,22 @@ class StatusPublisher:
                 self.publish()
             except Exception:  # noqa: BLE001
                 log.exception("final status publication failed")
+
+
+def wait_status(bus: Any, keys: Keys, service: str, pred: Callable[[Status], bool], timeout_s: float) -> Status | None:
+    """The first `Status` of `service` received from now on for which `pred` holds, waiting at most
+    `timeout_s` [s]; None if none did (undecodable ones are skipped). For monitors and tests: a
+    wait on a state the services report (a counter reached, safe mode entered), never a fixed sleep."""
+    deadline = time.monotonic() + timeout_s
+    with bus.subscribe(keys.status(service), kind="latest", size=16) as sub:
+        while (left := deadline - time.monotonic()) > 0:
+            sample = sub.recv(timeout_s=left)
+            if sample is None:
+                continue
+            try:
+                st = decode(sample.payload, Status, loop=keys.loop_name)
+            except MessageError:
+                continue
+            if pred(st):
+                return st
+    return None

@@ -9,6 +9,7 @@ import numpy as np
 
 from po4ao.common.transport import messages as m
 from po4ao.common.transport.keys import Keys
+from po4ao.common.transport.status_link import wait_status
 from po4ao.common.telemetry import read
 
 # Small learning settings for `tiny` (9x9 DM, 69 actuators): 200-frame episodes, 3 warm-up
@@ -20,13 +21,6 @@ LEARN = ["--scenario", "tiny", "--set", "po4ao.episode_frames=200", "--set", "po
 def _log(svc) -> str:
     """A service's log so far (read from its file: works after the service was stopped, too)."""
     return svc.log.read_text(errors="replace")
-
-
-def _statuses(sub, loop: str) -> list[m.Status]:
-    out = []
-    while (s := sub.try_recv()) is not None:
-        out.append(m.decode(s.payload, m.Status, loop=loop))
-    return out
 
 
 def test_actor_integrator_over_the_bus_reproduces_the_plants_internal_integrator(services, loop_name, plant_endpoint, tmp_path):
@@ -81,7 +75,6 @@ def test_plant_actor_learner_learn_over_the_bus(services, client_bus, loop_name,
     k = Keys(loop_name)
     bus = client_bus("client")
     actor_status = bus.subscribe(k.status("actor"), kind="fifo")
-    learner_status = bus.subscribe(k.status("learner"), kind="fifo")
     plant = services("plant", ["po4ao-plant", *LEARN, "--loop", loop_name, "--listen", plant_endpoint,
                                "--frames", "60000", "--wait-actor", "120", "--summary-json", str(tmp_path / "plant.json"),
                                "--no-progress"])
@@ -95,13 +88,12 @@ def test_plant_actor_learner_learn_over_the_bus(services, client_bus, loop_name,
     deadline = time.monotonic() + 100
     last = None
     while time.monotonic() < deadline:
-        for st in _statuses(actor_status, loop_name):
-            last = st
+        if (s := actor_status.recv(timeout_s=0.3)) is not None:  # waits for the next status
+            last = m.decode(s.payload, m.Status, loop=loop_name)
         if last is not None and last.counters.get("policy_version", 0) >= 3 and last.counters.get("policy_swaps", 0) >= 3:
             break
         assert plant.proc.poll() is None and actor.proc.poll() is None and learner.proc.poll() is None, \
             (_log(plant)[-2000:], _log(actor)[-2000:], _log(learner)[-2000:])
-        time.sleep(0.3)
     assert last is not None and last.counters.get("policy_version", 0) >= 3, (last, _log(actor)[-3000:])
     # the learner's queryable serves the newest weights (what a restarting actor fetches)
     replies = bus.get(k.policy_latest, timeout_s=5.0)
@@ -114,11 +106,8 @@ def test_plant_actor_learner_learn_over_the_bus(services, client_bus, loop_name,
     assert plant.stop() == 0, _log(plant)
     assert actor.stop() == 0, _log(actor)
     shipped = json.loads((tmp_path / "actor.json").read_text())["replay_chunks"]
-    deadline = time.monotonic() + 30  # until the learner reports every chunk the actor shipped
-    while time.monotonic() < deadline:
-        if any(st.counters.get("replay_chunks", -1) >= shipped for st in _statuses(learner_status, loop_name)):
-            break
-        time.sleep(0.2)
+    # until the learner reports every chunk the actor shipped
+    wait_status(bus, k, "learner", lambda st: st.counters.get("replay_chunks", -1) >= shipped, 30)
     assert learner.stop() == 0, _log(learner)
 
     p = json.loads((tmp_path / "plant.json").read_text())
@@ -165,7 +154,7 @@ def test_learner_detects_gaps_rejects_bad_chunks_and_resumes_from_its_checkpoint
     replay_pub = bus.publisher(k.replay, kind="reliable")
     learner = services("learner1", ["po4ao-learner", *common, "--max-versions", "2", "--summary-json", str(tmp_path / "l1.json")])
     assert bus.wait_alive(k.alive("learner"), timeout_s=90), _log(learner)
-    time.sleep(0.5)  # the learner's subscription reaches this session
+    assert replay_pub.wait_matched(timeout_s=30)  # the learner's subscription reaches this session
     rng = np.random.default_rng(0)
     n_act = 69
     replay_pub.put(_chunk(loop_name, 0, 0, n_act, 200, True, rng))

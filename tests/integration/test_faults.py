@@ -1,4 +1,4 @@
-"""Faults with real processes (issue 6): fuzzed messages on every subscribed key, a foreign
+"""Faults with real processes: fuzzed messages on every subscribed key, a foreign
 publisher on the command key, the actor and the learner killed and restarted."""
 
 from __future__ import annotations
@@ -15,10 +15,11 @@ import pytest
 from po4ao.common import config
 from po4ao.common.geometry import DMGeometry
 from po4ao.common.transport.keys import Keys
-from po4ao.common.transport.messages import Cmd, Obs, PolicyWeights, ReplayChunk, Status, decode, encode
+from po4ao.common.transport.messages import Cmd, Obs, PolicyWeights, ReplayChunk, decode, encode
 from po4ao.common.control.networks import Policy, make_arch, modal_filter, policy_tensors
 from po4ao.common.rerun_log import entity_rows
 from po4ao.common.transport.calibration_link import fetch_calibration
+from po4ao.common.transport.status_link import wait_status
 
 TINY = ["--scenario", "tiny", "--set", "po4ao.episode_frames=200", "--set", "po4ao.warmup_episodes=2",
         "--set", "po4ao.pretrain_cycles=1", "--set", "plant.cmd_timeout_s=0.3"]
@@ -59,26 +60,14 @@ def _mutations(valid: bytes, array_field: str, rng: np.random.Generator, extra: 
 
 
 def _fuzz(pub, variants: list[bytes], n: int, rng: np.random.Generator, pause_s: float) -> None:
-    time.sleep(0.5)  # a just-declared publisher's routes take a moment to reach the subscribers
+    assert pub.wait_matched(timeout_s=30), f"no subscriber on {pub.key}"  # a just-declared publisher's route
     for i in range(n):
         pub.put(variants[int(rng.integers(len(variants)))])
         if pause_s:
-            time.sleep(pause_s)
+            time.sleep(pause_s)  # paces the publisher
 
 
-def _wait_status(bus, keys: Keys, service: str, pred, timeout_s: float):
-    sub = bus.subscribe(keys.status(service), kind="latest", size=16)
-    deadline = time.monotonic() + timeout_s
-    try:
-        while time.monotonic() < deadline:
-            s = sub.recv(timeout_s=0.5)
-            if s is not None:
-                st = decode(s.payload, Status, loop=keys.loop_name)
-                if pred(st):
-                    return st
-        return None
-    finally:
-        sub.close()
+_wait_status = wait_status
 
 
 def test_ten_thousand_fuzzed_messages_reach_neither_the_dm_nor_the_replay(services, client_bus, loop_name, plant_endpoint, tmp_path):
@@ -128,7 +117,12 @@ def test_ten_thousand_fuzzed_messages_reach_neither_the_dm_nor_the_replay(servic
     obs = encode(Obs(loop=loop_name, seq=0, t_ns=0, frame=frames - 50, obs=np.full(N_ACT, MARKER, np.float32),
                      residual_nm=1.0, safe_mode=False))
     _fuzz(bus.publisher(k.obs, kind="reliable"), [obs, *_mutations(obs, "obs", rng)], PER_KEY, rng, 0.002)
-    time.sleep(1.0)
+    skipped_before = int(before.counters.get("skipped_obs", 0)) if before else 0
+
+    def refused(st) -> float:
+        return st.counters.get("rejected_obs", 0) + st.counters.get("stale_obs", 0) + st.counters.get("skipped_obs", 0) - skipped_before
+
+    _wait_status(bus, k, "actor", lambda st: refused(st) >= PER_KEY, 30)  # every one handled (else the count below fails)
     assert actor.stop() == 0, actor.output()[-3000:]
     assert learner.stop() == 0, learner.output()[-3000:]
 
@@ -136,11 +130,15 @@ def test_ten_thousand_fuzzed_messages_reach_neither_the_dm_nor_the_replay(servic
     a = json.loads((tmp_path / "actor.json").read_text())
     lr = json.loads((tmp_path / "learner.json").read_text())
     # every fuzzed message is accounted for, under its reason
-    assert p["rejected_cmds"] == p["rejected_publisher"] == PER_KEY
+    # the well-formed commands name no actor session ('publisher'); the others fail decoding first
+    assert p["rejected_cmds"] == PER_KEY and 0 < p["rejected_cmds_publisher"] < PER_KEY
     assert p["cmd_frames"] == frames and p["safe_mode_frames"] == 0
     assert lr["rejected_chunks"] == PER_KEY and lr["replay_chunks"] == a["replay_chunks"] and lr["seq_gaps"] == 0
-    assert a["rejected_weights"] + a["weights_refused"] + a["weights_superseded"] == PER_KEY
-    skipped_before = int(before.counters.get("skipped_obs", 0)) if before else 0
+    # the fuzzed weights: rejected, refused, or superseded by a newer one waiting with them; none taken.
+    # The actor offers only the newest waiting, so a learner's version may be superseded by its next one
+    # too: at most the versions it received (published and from the query) less those it took
+    handled = a["rejected_weights"] + a["weights_refused"] + a["weights_superseded"]
+    assert PER_KEY <= handled <= PER_KEY + lr["versions_published"] + a["weights_from_query"] - a["weights_offered"], (handled, a, lr)
     assert a["rejected_obs"] + a["stale_obs"] + a["skipped_obs"] - skipped_before == PER_KEY
     assert a["rejected_obs_publisher"] > 0 and a["frames"] == frames  # the valid ones were never answered
     # nothing reached the DM
@@ -170,7 +168,8 @@ def test_actor_killed_plant_keeps_the_loop_closed_and_a_new_actor_takes_over(ser
     actor2 = services("actor2", ["po4ao-actor", *common, "--connect", plant_endpoint, "--summary-json", str(tmp_path / "actor2.json")])
     st3 = _wait_status(bus, k, "plant", lambda s: s.state == "running" and s.counters["cmd_frames"] > 0, 120)
     assert st3 is not None, plant.output()[-3000:]
-    time.sleep(2.0)
+    # the new actor runs the loop a while
+    assert _wait_status(bus, k, "plant", lambda s: s.counters["cmd_frames"] > st3.counters["cmd_frames"] + 500, 60) is not None
     assert actor2.stop() == 0
     a2 = json.loads((tmp_path / "actor2.json").read_text())
     assert a2["weights_from_query"] >= 1 and a2["frames"] > 0  # it fetched the learner's latest weights
@@ -243,7 +242,7 @@ def test_replay_lost_with_an_expired_link_is_recovered_from_the_actor(services, 
     assert _wait_status(bus, k, "learner", lambda st: st.counters.get("replay_chunks", 0) >= 3, 120) is not None
     learner.proc.send_signal(signal.SIGSTOP)
     try:
-        time.sleep(4.0)
+        time.sleep(4.0)  # the thing under test: a learner frozen past the 1 s link lease
     finally:
         learner.proc.send_signal(signal.SIGCONT)
     assert plant.wait(300) == 0, plant.output()[-3000:]
@@ -293,7 +292,7 @@ def test_divergence_guard_hands_the_loop_to_the_integrator_until_a_newer_policy(
     assert cal is not None and bus.wait_alive(k.alive_any("actor"), timeout_s=60)
     bad = _runaway_policy(config.load("tiny", ["po4ao.episode_frames=200"]), cal)
     policy_pub = bus.publisher(k.policy, kind="reliable")
-    time.sleep(0.5)  # the publisher's route reaches the actor
+    assert policy_pub.wait_matched(timeout_s=30)  # the publisher's route reaches the actor
     policy_pub.put(encode(PolicyWeights(loop=loop_name, seq=0, policy_version=1, **bad)))
     st = _wait_status(bus, k, "actor", lambda s: s.counters.get("guard_events", 0) >= 1, 60)
     assert st is not None, actor.output()[-3000:]

@@ -16,9 +16,9 @@ FRAMES = 400
 BAD_VALUE = 0.7734  # never produced by the integrator below: shows whether a bad command reached the DM
 
 
-def _bad_commands(loop: str, frame: int, n_act: int) -> list[tuple[str, bytes]]:
+def _bad_commands(loop: str, frame: int, n_act: int, session: str) -> list[tuple[str, bytes]]:
     good = np.full(n_act, BAD_VALUE, np.float32)
-    ok = m.encode(m.Cmd(loop=loop, frame=frame, command=good, policy_version=0, controller="fuzz"))
+    ok = m.encode(m.Cmd(loop=loop, session=session, frame=frame, command=good, policy_version=0, controller="fuzz"))
     raw = msgpack.unpackb(ok, raw=False)
 
     def variant(**changes) -> bytes:
@@ -36,6 +36,9 @@ def _bad_commands(loop: str, frame: int, n_act: int) -> list[tuple[str, bytes]]:
         ("nonfinite", variant(command={**arr, "data": np.full(n_act, np.inf, "<f4").tobytes()})),
         ("loop", variant(loop="someone-else")),
         ("msgpack", b"\x93\x01\x02"),
+        # well-formed, but naming no session that holds an actor token of the loop
+        ("publisher", variant(session="")),
+        ("publisher", variant(session="abc123")),
     ]
 
 
@@ -68,11 +71,11 @@ def test_plant_process_serves_obs_takes_cmds_and_rejects_bad_ones(services, clie
         obs = m.decode(sample.payload, m.Obs, loop=loop_name, n_act=n_act)
         frames_seen.append(obs.frame)
         if obs.frame % 50 == 10:  # a burst of malformed commands before the good one
-            for reason, payload in _bad_commands(loop_name, obs.frame, n_act):
+            for reason, payload in _bad_commands(loop_name, obs.frame, n_act, bus.zid):
                 cmd_pub.put(payload)
                 expected_rejections[reason] = expected_rejections.get(reason, 0) + 1
         v = integ.step(np.asarray(obs.obs, float))
-        cmd_pub.put(m.encode(m.Cmd(loop=loop_name, seq=obs.frame, frame=obs.frame, command=v.astype(np.float32),
+        cmd_pub.put(m.encode(m.Cmd(loop=loop_name, session=bus.zid, seq=obs.frame, frame=obs.frame, command=v.astype(np.float32),
                                    policy_version=0, controller="integrator")))
     assert plant.wait(60) == 0, plant.output()
     assert frames_seen == list(range(FRAMES))  # lockstep: every frame, in order, none lost
@@ -80,7 +83,7 @@ def test_plant_process_serves_obs_takes_cmds_and_rejects_bad_ones(services, clie
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == FRAMES and summary["cmd_frames"] == FRAMES and summary["safe_mode_frames"] == 0
     for reason, n in expected_rejections.items():
-        assert summary[f"rejected_{reason}"] == n, (reason, summary)
+        assert summary[f"rejected_cmds_{reason}"] == n, (reason, summary)
     assert summary["rejected_cmds"] == sum(expected_rejections.values())
     assert summary["residual_nm_rms"] < 0.3 * summary["open_loop_nm_rms"]
 
@@ -114,7 +117,7 @@ def test_realtime_plant_ticks_on_the_clock_and_reports_drops_and_latency(service
     obs_sub = bus.subscribe(k.obs, kind="latest", size=4)
     cmd_pub = bus.publisher(k.cmd, kind="latest")
     bus.liveliness_token(k.alive_token("actor", bus.zid))
-    plant = services("plant", ["po4ao-plant", "--scenario", "tiny", "--realtime", "--loop", loop_name, "--listen", plant_endpoint,
+    plant = services("plant", ["po4ao-plant", "--scenario", "tiny", "--set", "plant.mode=\"realtime\"", "--loop", loop_name, "--listen", plant_endpoint,
                                "--frames", str(frames), "--summary-json", str(tmp_path / "s.json")])
     assert bus.wait_alive(k.alive("plant"), timeout_s=60), plant.output()
     integ = Integrator(69, 0.4, 0.99)
@@ -124,7 +127,8 @@ def test_realtime_plant_ticks_on_the_clock_and_reports_drops_and_latency(service
             continue
         obs = m.decode(sample.payload, m.Obs, loop=loop_name, n_act=69)
         v = integ.step(np.asarray(obs.obs, float))
-        cmd_pub.put(m.encode(m.Cmd(loop=loop_name, frame=obs.frame, command=v.astype(np.float32), policy_version=0, controller="integrator")))
+        cmd_pub.put(m.encode(m.Cmd(loop=loop_name, session=bus.zid, frame=obs.frame, command=v.astype(np.float32),
+                                   policy_version=0, controller="integrator")))
     assert plant.wait(30) == 0, plant.output()
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["frames"] == frames and s["mode"] == "realtime"

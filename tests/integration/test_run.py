@@ -27,6 +27,7 @@ from po4ao.common.transport.bus import Bus, endpoint, free_port
 from po4ao.common.config import BusConfig, from_toml
 from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.messages import Obs, decode
+from po4ao.common.transport.status_link import wait_status
 from po4ao.common.rerun_log import entity_rows
 from po4ao.compose.children import console_script
 from po4ao.plant.service import RERUN_COLUMNS, RERUN_IMAGE_EVERY, RERUN_PSF_EVERY
@@ -169,24 +170,18 @@ def test_two_runs_on_one_network_never_see_each_others_messages(tmp_path):
 
 @pytest.mark.parametrize("victim", ["actor", "learner"])
 def test_killing_a_child_stops_the_run_and_names_it(tmp_path, victim):
-    out = tmp_path / "run"
-    proc = po4ao(["run", *SHORT[:-5], "--train-episodes", "200", "--eval-episodes", "3", "--no-progress",
-                  "--skip-integrator", "--out", str(out)])
-    pid = None
-    deadline = time.monotonic() + 180
-    while pid is None and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.5)
-        try:
-            phase = json.loads((out / "run.json").read_text())["phases"].get("po4ao", {})
-        except (FileNotFoundError, json.JSONDecodeError):
-            continue
-        actor_log = out / "logs" / "actor-po4ao.log"
-        if actor_log.exists() and "actor ready" in actor_log.read_text():  # the loop is running
-            pid = phase.get("children", {}).get(victim, {}).get("pid")
-    assert pid is not None, proc.communicate(timeout=30)
-    time.sleep(1.0)
-    os.kill(pid, signal.SIGKILL)
-    rc, _, err = finish(proc, 60)
+    out, router_ep, loop = tmp_path / "run", endpoint(free_port()), f"kill-{victim}"
+    with Bus(BusConfig(loop=loop, mode="router", listen=[router_ep]), role="client") as bus:
+        proc = po4ao(["run", *SHORT[:-5], "--train-episodes", "200", "--eval-episodes", "3", "--no-progress",
+                      "--skip-integrator", "--loop", loop, "--connect", router_ep, "--out", str(out)])
+        # the loop is running: the plant reports frames answered by the actor
+        running = wait_status(bus, Keys(loop), "plant", lambda st: st.counters.get("cmd_frames", 0) >= 200, 180)
+        if running is None:
+            rc, _, err = finish(proc, 5)  # (fails itself if po4ao still runs: it is stopped first)
+            pytest.fail(f"no plant status with frames answered; po4ao exited {rc}: {err[-3000:]}")
+        pid = json.loads((out / "run.json").read_text())["phases"]["po4ao"]["children"][victim]["pid"]
+        os.kill(pid, signal.SIGKILL)
+        rc, _, err = finish(proc, 60)
     assert rc == 1, err
     assert f"{victim} (pid {pid}) killed by SIGKILL" in err
     # and nothing is left running

@@ -7,7 +7,6 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
-import time
 from pathlib import Path
 
 import pytest
@@ -56,18 +55,32 @@ def test_the_documented_router_config_lets_only_the_actor_host_command_the_dm(tm
         cmds = plant.subscribe(k.cmd, kind="fifo")
         obs_at_actor = actor.subscribe(k.obs, kind="fifo")
         obs_at_viewer = viewer.subscribe(k.obs, kind="fifo")
-        time.sleep(1.0)  # the subscriptions reach the router
-        actor.publisher(k.cmd, kind="reliable").put(b"cmd from the actor host")
-        viewer.publisher(k.cmd, kind="reliable").put(b"cmd from the viewer host")
-        plant.publisher(k.obs, kind="reliable").put(b"obs from the plant host")
-        viewer.publisher(k.obs, kind="reliable").put(b"obs from the viewer host")
-        deadline = time.monotonic() + 3.0
-        while (len(cmds) < 1 or len(obs_at_actor) < 1 or len(obs_at_viewer) < 1) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        time.sleep(0.5)  # anything the router would wrongly forward arrives meanwhile
+        # Routes before the puts. Each reader declares a token after its subscription: a session
+        # that sees the token knows the router had the subscription first (a session's declarations
+        # arrive in order). The plant must reach both obs readers, the viewer the actor's.
+        actor.liveliness_token("po4ao/papyrus/alive/test/actor")
+        viewer.liveliness_token("po4ao/papyrus/alive/test/viewer")
+        for session, reader in ((plant, "actor"), (plant, "viewer"), (viewer, "actor")):
+            assert session.wait_alive(f"po4ao/papyrus/alive/test/{reader}", timeout_s=10)
+        pubs = {"actor cmd": actor.publisher(k.cmd, kind="reliable"), "viewer cmd": viewer.publisher(k.cmd, kind="reliable"),
+                "plant obs": plant.publisher(k.obs, kind="reliable"), "viewer obs": viewer.publisher(k.obs, kind="reliable")}
+        for name, pub in pubs.items():
+            assert pub.wait_matched(timeout_s=10), name
+        pubs["actor cmd"].put(b"cmd from the actor host")
+        pubs["viewer cmd"].put(b"cmd from the viewer host")
+        pubs["plant obs"].put(b"obs from the plant host")
+        pubs["viewer obs"].put(b"obs from the viewer host")
+
+        def received(sub, n: int) -> list[bytes]:
+            """The first `n` samples, then any more within 0.5 s (what the router would wrongly forward)."""
+            got = [sub.recv(timeout_s=10) for _ in range(n)]
+            while (extra := sub.recv(timeout_s=0.5)) is not None:
+                got.append(extra)
+            return [s.payload if s is not None else None for s in got]
+
         # the router drops what a host may not publish: commands from anyone but the actor's host,
         # observations from anyone but the plant's; the others still read
-        assert [s.payload for s in cmds.drain()] == [b"cmd from the actor host"]
-        assert [s.payload for s in obs_at_actor.drain()] == [b"obs from the plant host"]
+        assert received(cmds, 1) == [b"cmd from the actor host"]
+        assert received(obs_at_actor, 1) == [b"obs from the plant host"]
         # (a session's own publication reaches its own subscriber locally, without the router)
-        assert sorted(s.payload for s in obs_at_viewer.drain()) == [b"obs from the plant host", b"obs from the viewer host"]
+        assert sorted(received(obs_at_viewer, 2)) == [b"obs from the plant host", b"obs from the viewer host"]

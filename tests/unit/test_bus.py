@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import statistics
 import struct
@@ -40,12 +41,18 @@ WAIT_S = 10.0
 
 
 def wait_for(pred, timeout_s: float = WAIT_S, period_s: float = 0.01) -> bool:
+    """Whether `pred()` holds within `timeout_s` [s], asked every `period_s` (for states with no event to wait on)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if pred():
             return True
-        time.sleep(period_s)
+        time.sleep(period_s)  # the poll period of this deadline-bounded wait
     return bool(pred())
+
+
+def blocked_in_recv(sub: Subscription) -> bool:
+    """A reader waits in `sub.recv` (CPython's Condition lists its waiters)."""
+    return bool(sub._not_empty._waiters)
 
 
 def unique_loop() -> str:
@@ -149,8 +156,10 @@ def test_latest_pubsub_delivers_with_its_qos(net):
     actor._session.declare_subscriber(key, raw.append)
     pub = plant.publisher(key, kind="latest")
     s = put_until_received(pub, sub, b"frame")
-    assert s == Sample(b"frame", key, plant.zid)
-    assert s.source == plant.zid != actor.zid
+    assert s == Sample(b"frame", key)
+    # the zid a sender stamps in its messages' `session`: zenoh's own text form, lowercase hex
+    assert plant.zid == str(plant._session.zid()) != actor.zid
+    assert re.fullmatch(r"[0-9a-f]{1,32}", plant.zid) and re.fullmatch(r"[0-9a-f]{1,32}", actor.zid)
     assert wait_for(lambda: raw)
     assert raw[0].express is True
     assert raw[0].priority == zenoh.Priority.REAL_TIME
@@ -161,7 +170,7 @@ def test_latest_pubsub_delivers_with_its_qos(net):
     raw_r = []
     plant._session.declare_subscriber(rkey, raw_r.append)
     rpub = actor.publisher(rkey, kind="reliable")
-    assert put_until_received(rpub, rsub).source == actor.zid
+    assert put_until_received(rpub, rsub, b"chunk") == Sample(b"chunk", rkey)
     assert wait_for(lambda: raw_r)
     assert raw_r[0].priority == zenoh.Priority.DATA
     assert raw_r[0].congestion_control == zenoh.CongestionControl.BLOCK
@@ -171,7 +180,7 @@ def test_latest_pubsub_delivers_with_its_qos(net):
     raw_s = []
     actor._session.declare_subscriber(skey, raw_s.append)
     spub = plant.publisher(skey, kind="lossy")
-    assert put_until_received(spub, ssub).source == plant.zid
+    assert put_until_received(spub, ssub, b"psf") == Sample(b"psf", skey)
     assert wait_for(lambda: raw_s)
     assert raw_s[0].priority == zenoh.Priority.DATA_LOW
     assert raw_s[0].congestion_control == zenoh.CongestionControl.DROP and raw_s[0].express is False
@@ -189,16 +198,31 @@ def test_recv_timeout_and_wakeup(net):
     got = []
     t = threading.Thread(target=lambda: got.append(sub.recv(WAIT_S)))  # a blocked reader is woken by a sample
     t.start()
-    time.sleep(0.05)
+    assert wait_for(lambda: blocked_in_recv(sub))
     pub.put(b"wake")
     t.join(WAIT_S)
     assert got and got[0].payload == b"wake"
     t = threading.Thread(target=lambda: got.append(sub.recv(None)))  # ... and by close
     t.start()
-    time.sleep(0.05)
+    assert wait_for(lambda: blocked_in_recv(sub))
     sub.close()
     t.join(WAIT_S)
     assert got[-1] is None and not t.is_alive()
+
+
+def test_wait_matched_follows_zenohs_matching_status(net):
+    """A publisher waits for a remote subscriber's route, then its first put arrives; without a
+    subscriber it times out, and an undeclared subscriber no longer matches."""
+    plant, actor, root = net
+    pub = plant.publisher(f"{root}/plant/obs", kind="reliable")
+    assert not pub.wait_matched(0.2)
+    sub = actor.subscribe(f"{root}/plant/*", kind="fifo")
+    assert pub.wait_matched(WAIT_S)
+    pub.put(b"first")
+    s = sub.recv(WAIT_S)
+    assert s is not None and s.payload == b"first"
+    sub.close()
+    assert wait_for(lambda: not pub.wait_matched(0.0))
 
 
 def test_latest_ring_keeps_newest(net):
@@ -232,7 +256,7 @@ def test_fifo_reliable_delivers_everything_in_order(net):
 
     producer = threading.Thread(target=produce)
     producer.start()
-    time.sleep(0.2)  # a slow start: the fifo runs past its size and must not lose anything
+    time.sleep(0.2)  # the thing under test: a reader that starts late, the fifo runs past its size and must lose nothing
     got = []
     for _ in range(n):
         s = sub.recv(WAIT_S)
@@ -259,7 +283,7 @@ def test_fifo_survives_a_reader_stall_longer_than_the_lease(net):
     pub = actor.publisher(key, kind="reliable")
     producer = threading.Thread(target=lambda: [pub.put(struct.pack("<q", i) + body) for i in range(n)])
     producer.start()
-    time.sleep(2.5 * LEASE_MS / 1000)
+    time.sleep(2.5 * LEASE_MS / 1000)  # the thing under test: a reader stalled past the link lease
     got = []
     for _ in range(n):
         s = sub.recv(WAIT_S)
@@ -387,7 +411,7 @@ def test_gossip_links_two_connecting_peers_directly():
         hub.close()
         assert wait_for(lambda: hub.zid not in a.peers())
         sub.drain()
-        assert put_until_received(pub, sub, b"hub gone").source == a.zid
+        assert put_until_received(pub, sub, b"hub gone").payload == b"hub gone"
     finally:
         b.close()
         a.close()
@@ -400,10 +424,10 @@ def test_actor_started_before_the_listener_connects_when_it_comes_up():
     key = f"po4ao/{loop}/plant/obs"
     with Bus(BusConfig(loop=loop, connect=[ep]), role="actor") as actor:  # nobody listens yet
         sub = actor.subscribe(key, kind="latest")
-        time.sleep(0.3)
+        time.sleep(0.3)  # the thing under test: the actor runs a while with nobody to connect to
         with Bus(BusConfig(loop=loop, listen=[ep]), role="plant") as plant:
             s = put_until_received(plant.publisher(key, kind="latest"), sub, b"late plant")
-            assert s.source == plant.zid
+            assert s.payload == b"late plant"
 
 
 _CHILD = """
@@ -419,7 +443,7 @@ i = 0
 while True:
     pub.put(i.to_bytes(8, "little"))
     i += 1
-    time.sleep(0.01)
+    time.sleep(0.01)  # paces the publisher: 100 Hz
 """
 
 
@@ -439,7 +463,8 @@ def test_real_process_publishes_and_its_token_vanishes_when_killed(sig):
             assert plant.wait_alive(alive_key, timeout_s=30.0), "child never came up"
             child_zid = child.stdout.readline().strip()
             s = sub.recv(WAIT_S)
-            assert s is not None and s.source == child_zid != plant.zid
+            assert s is not None and len(s.payload) == 8
+            assert child_zid in plant.peers() and child_zid != plant.zid
             assert plant.alive(f"po4ao/{loop}/alive/*") == {alive_key}
             os.kill(child.pid, sig)
             if sig == signal.SIGKILL:

@@ -58,3 +58,19 @@ def test_standalone_plant_writes_the_summary_the_issue_names(tmp_path):
     assert 0 < s["strehl_1450"] <= 1 and s["gain"] == 0.5
     assert config.from_toml((tmp_path / "config.toml").read_text()).control.gain == 0.5  # saved with the run
     assert "residual" in out.stdout and "Strehl" in out.stdout
+
+
+def test_the_readme_lists_every_command():
+    """Every console script and every `po4ao` subcommand has its row in the README's command table."""
+    import tomllib
+
+    from po4ao.compose.cli import COMMANDS, SERVICES
+
+    root = Path(__file__).resolve().parents[2]
+    readme = (root / "README.md").read_text()
+    scripts = tomllib.loads((root / "pyproject.toml").read_text())["project"]["scripts"]
+    for name in scripts:
+        if name != "po4ao":
+            assert f"`{name}`" in readme, name
+    for name in [*COMMANDS, *SERVICES, "scenarios", "config"]:
+        assert f"`po4ao {name}" in readme, name

@@ -33,6 +33,14 @@ def unseq(s: Sample) -> int:
     return struct.unpack("<q", s.payload[:8])[0]
 
 
+def until_blocked(sub, timeout_s: float = 10.0) -> None:
+    """Return once a reader waits in `sub.recv` (CPython's Condition lists its waiters)."""
+    deadline = time.monotonic() + timeout_s
+    while not sub._not_empty._waiters:
+        assert time.monotonic() < deadline, "the reader never blocked"
+        time.sleep(0.001)  # the poll period of this deadline-bounded wait
+
+
 # ---------------------------------------------------------------------------------------------
 # Key expressions
 
@@ -117,7 +125,7 @@ def test_latest_delivers_and_ring_keeps_newest(net):
     sub = actor.subscribe("po4ao/a/plant/obs", kind="latest", size=4)
     pub = plant.publisher("po4ao/a/plant/obs", kind="latest")
     pub.put(b"first")
-    assert sub.recv(0) == Sample(b"first", "po4ao/a/plant/obs", plant.zid)
+    assert sub.recv(0) == Sample(b"first", "po4ao/a/plant/obs")
     for i in range(50):
         pub.put(seq(i))
     assert [unseq(s) for s in sub.drain()] == [46, 47, 48, 49]
@@ -178,18 +186,30 @@ def test_recv_wakes_on_put_and_on_close(net):
     got = []
     t = threading.Thread(target=lambda: got.append(sub.recv(10.0)))
     t.start()
-    time.sleep(0.02)
+    until_blocked(sub)
     pub.put(b"wake")
     t.join(10.0)
     assert got[0].payload == b"wake"
     t = threading.Thread(target=lambda: got.append(sub.recv(None)))
     t.start()
-    time.sleep(0.02)
+    until_blocked(sub)
     sub.close()
     t.join(10.0)
     assert got[1] is None and not t.is_alive()
     pub.put(b"after close")  # a closed subscription receives nothing
     assert sub.try_recv() is None
+
+
+def test_wait_matched_waits_for_a_matching_subscription(net):
+    plant, actor = net
+    pub = plant.publisher("po4ao/a/plant/obs", kind="latest")
+    assert not pub.wait_matched(0.0)
+    actor.subscribe("po4ao/b/**", kind="latest")  # another loop: no match
+    assert not pub.wait_matched(0.01)
+    t = threading.Thread(target=lambda: actor.subscribe("po4ao/a/*/obs", kind="latest"))
+    t.start()  # declared from another thread while the publisher waits
+    assert pub.wait_matched(10.0)
+    t.join()
 
 
 def test_wildcard_subscriptions_and_loop_isolation(net):
@@ -211,7 +231,7 @@ def test_a_bus_hears_itself_and_callbacks(net):
     h = actor.subscribe_callback("po4ao/a/*", got.append)
     actor.subscribe_callback("po4ao/a/k", lambda s: 1 / 0)  # logged, does not stop delivery
     plant.publisher("po4ao/a/k", kind="latest").put(b"x")
-    assert own.try_recv().source == plant.zid
+    assert own.try_recv().payload == b"x"
     assert [s.payload for s in got] == [b"x"]
     h.close()
     plant.publisher("po4ao/a/k", kind="latest").put(b"y")

@@ -53,11 +53,11 @@ def test_emccd_excess_noise_doubles_the_photon_noise_variance(make_system):
 
 
 def _closed_loop(system: AOSystem, frames: int, seed: int = 11) -> tuple[dict, np.ndarray]:
-    loop = SystemStepper(system, frames=frames)
-    loop.reset(seed)
+    stepper = SystemStepper(system, frames=frames)
+    stepper.reset(seed)
     for _ in range(frames):
-        loop.advance(loop.internal_command())
-    return loop.summary(), loop.series("residual_nm")
+        stepper.advance(stepper.internal_command())
+    return stepper.summary(), stepper.series("residual_nm")
 
 
 def test_nominal_closed_loop_is_stable_and_far_below_open_loop():
@@ -94,16 +94,16 @@ def test_measuring_the_next_frame_ahead_gives_the_same_run(tmp_path):
     runs = []
     for ahead in (False, True):
         with TelemetryWriter(tmp_path / f"{ahead}.h5") as tw:
-            loop = SystemStepper(AOSystem(cfg), frames=frames, telemetry=tw, stats_from=stats_from)
-            loop.reset(3)
+            stepper = SystemStepper(AOSystem(cfg), frames=frames, telemetry=tw, stats_from=stats_from)
+            stepper.reset(3)
             obs = []
             for _ in range(frames):
                 if ahead:
-                    assert loop.prefetch()
-                cmd = loop.internal_command()  # from the current frame: the prefetched one is not seen yet
-                obs.append(loop.current.obs.copy())
-                loop.advance(cmd)
-            runs.append((np.array(obs), loop.summary(), loop.system.science.long_exposure()))
+                    assert stepper.prefetch()
+                cmd = stepper.internal_command()  # from the current frame: the prefetched one is not seen yet
+                obs.append(stepper.current.obs.copy())
+                stepper.advance(cmd)
+            runs.append((np.array(obs), stepper.summary(), stepper.system.science.long_exposure()))
     (o0, s0, le0), (o1, s1, le1) = runs
     np.testing.assert_array_equal(o0, o1)
     np.testing.assert_array_equal(le0, le1)
@@ -115,8 +115,8 @@ def test_measuring_the_next_frame_ahead_gives_the_same_run(tmp_path):
 
 
 def test_measuring_ahead_needs_a_delay_of_two_frames():
-    loop = SystemStepper(AOSystem(config.load("tiny", ["loop.delay_frames=1"])), frames=10)
-    loop.reset(1)
-    assert not loop.prefetch()
+    stepper = SystemStepper(AOSystem(config.load("tiny", ["loop.delay_frames=1"])), frames=10)
+    stepper.reset(1)
+    assert not stepper.prefetch()
     with pytest.raises(RuntimeError):
-        loop.system.step_ahead()
+        stepper.system.step_ahead()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import tracemalloc
 
 import msgpack
@@ -466,3 +467,44 @@ def test_bytes_like_payloads():
     payload = encode(sample(Cmd))
     for p in (bytearray(payload), memoryview(payload)):
         assert decode(p, Cmd, n_act=N_ACT).frame == 1234
+
+
+# ---------------------------------------------------------------------------------------------
+# The session envelope field and the wire rules declared on the fields.
+
+
+@pytest.mark.parametrize("cls", ALL, ids=lambda c: c.__name__)
+def test_session_travels_in_the_envelope_and_must_be_a_str(cls):
+    msg = sample(cls)
+    msg.session = "9b9511fc3ab496177142f09cdd9a1fd6"
+    wire = msgpack.unpackb(encode(msg))
+    assert wire["session"] == msg.session
+    assert decode(encode(msg), cls, loop=LOOP, n_act=N_ACT).session == msg.session
+    assert decode(encode(sample(cls)), cls, loop=LOOP).session == ""  # the default: a sender without a token
+    with pytest.raises(MessageError, match=rf"^{cls.__name__}\.session: expected str, got int$") as info:
+        decode(msgpack.packb({**wire, "session": 5}), cls, loop=LOOP)
+    assert info.value.reason == "type"
+    msg.session = b"bytes"
+    with pytest.raises(MessageError, match=rf"^{cls.__name__}\.session: expected str") as info:
+        encode(msg)
+    assert info.value.reason == "type"
+
+
+@pytest.mark.parametrize("cls", ALL, ids=lambda c: c.__name__)
+def test_every_field_declares_its_wire_rule_and_the_wire_map_follows_the_fields(cls):
+    fields = dataclasses.fields(cls)
+    assert all("wire" in f.metadata for f in fields), [f.name for f in fields if "wire" not in f.metadata]
+    assert list(M.wire_fields(cls)) == [f.name for f in fields]
+    # on the wire: schema, version, then every field in declaration order, envelope first
+    assert list(msgpack.unpackb(encode(sample(cls)))) == ["schema", "version", *(f.name for f in fields)]
+
+
+def test_wire_rules_say_their_type_as_the_protocol_doc_writes_it():
+    from po4ao.common.transport import wire as W
+
+    assert [W.Int().text, W.Int(lo=1).text, W.Float().text, W.Float(positive=True).text] == [
+        "int >= 0", "int >= 1", "float", "float > 0"]
+    assert W.Array("<f4", "n_act").text == "float32 (n_act,)" and W.Array("<f4", "n_act").ndim == 1
+    assert W.Array("|b1", "n_across", "n_across").text == "bool (n_across, n_across)"
+    assert M.wire_fields(Obs)["obs"].text == "float32 (n_act,)"
+    assert set(M.MESSAGES) >= set(ALL)

@@ -167,8 +167,8 @@ def test_policy_optimisation_beats_the_best_integrator_on_a_delayed_sinusoid():
         rec = runner.take_finished()
         if rec is None:
             continue
-        replay_pub.put(m.encode(m.ReplayChunk(loop="alg", seq=rec.episode, episode=rec.episode, first_frame=rec.first_frame,
-                                              obs=rec.obs, actions=rec.actions, warmup=rec.warmup, policy_version=rec.policy_version)))
+        rec.loop, rec.seq = "alg", rec.episode  # the runner's record is the chunk; its envelope is the sender's to stamp
+        replay_pub.put(m.encode(rec))
         while (s := replay_sub.try_recv()) is not None:
             chunk = m.decode(s.payload, m.ReplayChunk, loop="alg", n_act=N_ACT)
             trainer.add_episode(chunk.obs, chunk.actions, chunk.warmup)
@@ -206,7 +206,7 @@ def test_divergence_guard_hands_the_loop_to_the_integrator_until_a_newer_version
     for _ in range(50):  # weights that arrive mid-episode wait for its end: this one stays on the integrator
         runner.step(quiet)
     rec = runner.take_finished()
-    assert rec is not None and rec.controller == "integrator" and not rec.guard_fired
+    assert rec is not None and rec.policy_version == 0 and runner.guard_events == 0  # the integrator ran it
     assert runner.controller == "po4ao" and runner.policy_version == 1  # swapped at the boundary
     loud = 10 * quiet  # power 100x the reference
     controllers = []
@@ -214,13 +214,13 @@ def test_divergence_guard_hands_the_loop_to_the_integrator_until_a_newer_version
         runner.step(loud)
         controllers.append(runner.controller)
     rec = runner.take_finished()
-    assert rec.guard_fired and runner.guard_events == 1 and rec.obs.shape == (50, N_ACT)  # recorded through the switch
+    assert rec.policy_version == 1 and runner.guard_events == 1 and rec.obs.shape == (50, N_ACT)  # recorded through the switch
     assert controllers[:2] == ["po4ao", "po4ao"] and controllers[2] == "integrator"  # third loud frame trips it
     assert runner.suspended_version == 1
     for _ in range(50):  # next episode, no new version: still the integrator, however quiet
         runner.step(quiet)
     rec = runner.take_finished()
-    assert rec.controller == "integrator" and not rec.guard_fired and runner.controller == "integrator"
+    assert rec.policy_version == 0 and runner.guard_events == 1 and runner.controller == "integrator"
     assert runner.offer_weights(arch, tensors, 2)
     for _ in range(50):
         runner.step(quiet)

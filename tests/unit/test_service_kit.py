@@ -18,9 +18,11 @@ from po4ao.common.config import BusConfig
 from po4ao.common.transport.fakebus import FakeBus, FakeNetwork
 from po4ao.common.control.integrator import Integrator
 from po4ao.common.transport.keys import Keys
-from po4ao.common.service.counting import Rejections
 from po4ao.common.service.latency import LatencyRing
-from po4ao.learner.service import LearnerService, SeqTracker
+from po4ao.actor.options import ActorOptions
+from po4ao.common.service.counting import Counters, Rejections, merged, rejections
+from po4ao.learner.options import LearnerOptions
+from po4ao.learner.service import LearnerService
 
 LOOP = "unit"
 
@@ -106,47 +108,37 @@ def test_latency_ring_keeps_the_newest_and_reports_percentiles():
     assert ring.max_ns == 12_000 and ring.n == 12
 
 
-def test_seq_tracker_gaps_restarts_duplicates():
-    t = SeqTracker()
-    assert t.check(5, "a") == ("ok", 0)  # joined under way
-    assert t.check(6, "a") == ("ok", 0)
-    assert t.check(9, "a") == ("gap", 2)
-    assert t.check(9, "a") == ("duplicate", 0)
-    assert t.check(0, "b") == ("restart", 0)  # another publisher: a new sequence
-    assert t.check(1, "b") == ("ok", 0)
-    assert t.check(0, "b") == ("restart", 0)  # seq went back: the actor restarted
-    assert (t.gaps, t.gap_events, t.restarts, t.duplicates) == (2, 1, 2, 1)
-
-
-def test_seq_tracker_follows_missing_numbers_until_recovered_late_or_given_up():
-    t = SeqTracker()
-    t.check(0, "a", now=0.0)
-    assert t.check(3, "a", now=1.0) == ("gap", 2) and t.missing == {1: 1.0, 2: 1.0}
-    assert t.check(2, "a", now=1.5) == ("late", 0)  # out of order after all: not a restart
-    assert t.take_recovered(1) and not t.take_recovered(1)  # fetched once; a second copy is not new
-    assert t.check(1, "a") == ("duplicate", 0)  # the live copy of a recovered chunk
-    assert t.missing == {} and (t.recovered, t.late, t.gaps) == (1, 1, 2)
-    # the publisher says it sent seqs 0..6: 4, 5, 6 never came (a loss after the newest chunk)
-    assert t.note_sent(7, "b", now=2.0) == 0  # another publisher's report says nothing of this one
-    assert t.note_sent(4, "a", now=2.0) == 0  # nothing after 3 yet
-    assert t.note_sent(7, "a", now=2.0) == 3 and sorted(t.missing) == [4, 5, 6] and t.last == 6
-    assert t.check(5, "a") == ("late", 0)
-    assert t.give_up(older_than=1.0) == [] and sorted(t.give_up(older_than=3.0)) == [4, 6]
-    assert t.check(7, "a") == ("ok", 0) and (t.abandoned, t.gaps, t.gap_events) == (2, 5, 2)
-    t.check(10, "a", now=4.0)  # 8, 9 missing, then the publisher restarts: they cannot be asked for
-    assert t.check(0, "c") == ("restart", 0) and t.missing == {} and t.abandoned == 4
-    # a learner resumed from a checkpoint continues the sequence it saved: what came since is a gap
-    r = SeqTracker()
-    r.resume("c", 3, [1])
-    assert r.check(7, "c") == ("gap", 3) and sorted(r.missing) == [1, 4, 5, 6]
-
-
 def test_rejections_count_by_reason():
     r = Rejections("Obs")
     r.add("shape", "x")
     r.add("shape", "y")
     r.add("loop", "z")
     assert r.counters("rejected_obs") == {"rejected_obs": 3, "rejected_obs_shape": 2, "rejected_obs_loop": 1}
+
+
+def test_counters_give_their_fields_and_rejections_under_one_scheme():
+    from dataclasses import dataclass
+
+    @dataclass
+    class Some(Counters):
+        frames: int = 0
+        rejected_cmds: Rejections = rejections("Cmd")
+
+    a, b = Some(), Some()
+    a.frames += 2
+    a.rejected_cmds.add("shape", "x")
+    assert a.status() == {"frames": 2, "rejected_cmds": 1, "rejected_cmds_shape": 1}
+    assert b.status() == {"frames": 0, "rejected_cmds": 0}  # each instance its own Rejections
+    assert merged(a.status(), {"latency_us_p50": 3.0}) == {**a.status(), "latency_us_p50": 3.0}
+    with pytest.raises(ValueError, match="frames"):
+        merged(a.status(), {"frames": 1})  # one name twice would hide a counter
+
+    @dataclass
+    class Misnamed(Counters):
+        refused: Rejections = rejections("Cmd")
+
+    with pytest.raises(TypeError, match="rejected_"):
+        Misnamed()
 
 
 def test_checkpoint_is_atomic_and_round_trips(tmp_path, monkeypatch):
@@ -174,6 +166,30 @@ def test_checkpoint_is_atomic_and_round_trips(tmp_path, monkeypatch):
     (tmp_path / "junk.ckpt").write_bytes(b"not a checkpoint")
     with pytest.raises(ckpt.CheckpointError):
         ckpt.load(tmp_path / "junk.ckpt")
+
+
+def test_both_runners_implement_the_whole_runner_protocol_and_the_integrator_law_is_one():
+    """The frame loop asks no runner what it can do; in warm-up without noise PO4AO's runner gives
+    exactly the plant's integrator (the one law of po4ao.common.control.integrator)."""
+    from po4ao.actor.episodes import EpisodeRunner
+    from po4ao.actor.runner import IntegratorRunner, Runner
+
+    cal = _calibration()
+    n = int(cal.mask.sum())
+    cfg = _cfg("po4ao.warmup_noise=0.0", "po4ao.warmup_episodes=3")
+    runners = [IntegratorRunner(cfg, n), EpisodeRunner(cfg, cal.mask, cal.modal_basis, cal.n_controlled)]
+    assert all(isinstance(r, Runner) for r in runners)
+    ref = Integrator(n, cfg.control.gain, cfg.control.leak)
+    rng = np.random.default_rng(1)
+    for _ in range(25):
+        o = 0.3 * rng.standard_normal(n)  # large enough to hit the +-1 clamp
+        want = ref.step(o)
+        for r in runners:
+            assert np.array_equal(r.step(o), want)
+            r.prepare_next()
+    chunks = [r.take_finished() for r in runners]
+    assert chunks[0] is None and runners[0].episode == runners[1].episode == 2
+    assert not runners[0].offer_weights({}, {}, 1) and runners[0].policy_version == 0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -211,7 +227,7 @@ class _Plant:
         self.seq = 0
 
     def obs(self, frame: int, o: np.ndarray, n_act: int | None = None) -> None:
-        self.obs_pub.put(m.encode(m.Obs(loop=LOOP, seq=self.seq, frame=frame, obs=np.asarray(o, np.float32),
+        self.obs_pub.put(m.encode(m.Obs(loop=LOOP, session=self.bus.zid, seq=self.seq, frame=frame, obs=np.asarray(o, np.float32),
                                         residual_nm=1.0, safe_mode=False)))
         self.seq += 1
 
@@ -222,10 +238,11 @@ class _Plant:
 
 
 def _until(cond, timeout_s: float = 10.0) -> None:
+    """Return once `cond()` holds (a service thread's counter), failing after `timeout_s` [s]."""
     deadline = time.monotonic() + timeout_s
     while not cond():
         assert time.monotonic() < deadline, "condition not met in time"
-        time.sleep(0.001)
+        time.sleep(0.001)  # the poll period of this deadline-bounded wait
 
 
 def _start(service) -> tuple[threading.Thread, dict]:
@@ -244,7 +261,7 @@ def test_actor_integrator_answers_every_frame_and_rejects_bad_obs():
     n = plant.n_act
     cfg = _cfg()
     with FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP)) as bus:
-        svc = ActorService(cfg, bus, Keys(LOOP), controller="integrator", frames=30)
+        svc = ActorService(cfg, bus, Keys(LOOP), ActorOptions(controller="integrator", frames=30))
         thread, out = _start(svc)
         assert plant.bus.wait_alive(plant.k.alive_any("actor"), timeout_s=10)
         ref = Integrator(n, cfg.control.gain, cfg.control.leak)
@@ -254,19 +271,20 @@ def test_actor_integrator_answers_every_frame_and_rejects_bad_obs():
             if f == 5:
                 plant.obs_pub.put(m.encode(m.Obs(loop=LOOP, frame=f, obs=np.zeros(n - 1, np.float32),
                                                  residual_nm=1.0, safe_mode=False)))  # wrong actuator count
-                _until(lambda: svc.rejected_obs.total == 1)
+                _until(lambda: svc.counters.rejected_obs.total == 1)
                 plant.obs_pub.put(b"\x01garbage")
-                _until(lambda: svc.rejected_obs.total == 2)
+                _until(lambda: svc.counters.rejected_obs.total == 2)
             plant.obs(f, o)
             c = plant.cmd()
             assert c.frame == f and c.controller == "integrator" and c.policy_version == 0
+            assert c.session == bus.zid  # the plant applies a Cmd only when this names an actor token's session
             np.testing.assert_allclose(c.command, ref.step(o.astype(float)), rtol=1e-6, atol=1e-7)
             if f == 7:
                 plant.obs(7, o)  # duplicate frame: skipped, never answered twice
-                _until(lambda: svc.stale_obs == 1)
+                _until(lambda: svc.counters.stale_obs == 1)
             if f == 9:
                 plant.obs(0, o)  # far back, from the same plant session: stale too, not a restart
-                _until(lambda: svc.stale_obs == 2)
+                _until(lambda: svc.counters.stale_obs == 2)
         thread.join(10)
     s = out["summary"]
     assert s["frames"] == 30 and s["rejected_obs"] == 2 and s["rejected_obs_shape"] == 1 and s["rejected_obs_msgpack"] == 1
@@ -285,14 +303,15 @@ def test_actor_answers_only_plant_sessions_and_follows_a_restarted_plant():
     n = plant.n_act
     o = np.full(n, 1e-3, np.float32)
     with FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP)) as bus, FakeBus(net, role="client") as stranger:
-        svc = ActorService(_cfg(), bus, Keys(LOOP), controller="integrator", frames=8)
+        svc = ActorService(_cfg(), bus, Keys(LOOP), ActorOptions(controller="integrator", frames=8))
         thread, out = _start(svc)
         assert plant.bus.wait_alive(plant.k.alive_any("actor"), timeout_s=10)
         for f in range(4):
             plant.obs(f, o)
             assert plant.cmd().frame == f
-        stranger.publisher(plant.k.obs, kind="latest").put(m.encode(m.Obs(loop=LOOP, frame=4, obs=o, residual_nm=1.0, safe_mode=False)))
-        _until(lambda: svc.rejected_obs.by_reason["publisher"] == 1)
+        stranger.publisher(plant.k.obs, kind="latest").put(m.encode(m.Obs(loop=LOOP, session=stranger.zid, frame=4, obs=o,
+                                                                                   residual_nm=1.0, safe_mode=False)))
+        _until(lambda: svc.counters.rejected_obs.by_reason["publisher"] == 1)
         plant.bus.close()  # the plant stops; a new one starts from frame 0
         plant2 = _Plant(net, cal)
         for f in range(4):
@@ -301,6 +320,28 @@ def test_actor_answers_only_plant_sessions_and_follows_a_restarted_plant():
         thread.join(10)
     s = out["summary"]
     assert s["frames"] == 8 and s["plant_restarts"] == 1 and s["rejected_obs"] == 1 and s["stale_obs"] == 0
+
+
+def test_every_obs_of_a_burst_is_answered_or_counted_skipped_even_when_the_ring_overwrote_it():
+    """A burst of frames faster than the actor reads: it answers the newest it finds; every other one
+    is counted in skipped_obs, whether it waited in the subscription's ring or was overwritten there."""
+    from po4ao.actor.service import ActorService
+
+    net = FakeNetwork()
+    plant = _Plant(net, _calibration())
+    o = np.full(plant.n_act, 1e-3, np.float32)
+    with FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP)) as bus:
+        svc = ActorService(_cfg(), bus, Keys(LOOP), ActorOptions(controller="integrator"))
+        thread, out = _start(svc)
+        assert plant.bus.wait_alive(plant.k.alive_any("actor"), timeout_s=10)
+        for f in range(200):
+            plant.obs(f, o)
+        c = svc.counters
+        _until(lambda: c.frames + c.skipped_obs == 200)
+        svc.stop.set()
+        thread.join(10)
+    s = out["summary"]
+    assert s["frames"] + s["skipped_obs"] == 200 and s["frames"] >= 1 and s["stale_obs"] == s["rejected_obs"] == 0
 
 
 def test_actor_po4ao_swaps_weights_at_episode_boundaries_and_ships_replay():
@@ -325,7 +366,7 @@ def test_actor_po4ao_swaps_weights_at_episode_boundaries_and_ships_replay():
         return m.encode(m.PolicyWeights(loop=LOOP, policy_version=version, arch=arch_, tensors=tensors))
 
     with FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP)) as bus:
-        svc = ActorService(cfg, bus, k, controller="po4ao", frames=40)
+        svc = ActorService(cfg, bus, k, ActorOptions(controller="po4ao", frames=40))
         thread, out = _start(svc)
         assert plant.bus.wait_alive(k.alive_any("actor"), timeout_s=10)
         versions = []
@@ -344,7 +385,7 @@ def test_actor_po4ao_swaps_weights_at_episode_boundaries_and_ships_replay():
         assert [(c.seq, c.episode) for c in again] == [(2, 2)] and np.array_equal(again[0].obs, chunks[2].obs)
         assert learner.get(resend, payload=b"99") == [] and learner.get(resend, payload=b"-1; drop") == []
         assert learner.get(resend) == []
-        c = svc.counters()
+        c = svc.status()
         assert (c["replay_resent"], c["replay_resend_misses"], c["rejected_resend"]) == (1, 1, 2)
     s = out["summary"]
     # episode 0 warm-up, episode 1 policy phase without weights (integrator), episode 2 policy 1
@@ -356,47 +397,6 @@ def test_actor_po4ao_swaps_weights_at_episode_boundaries_and_ships_replay():
     assert [c.policy_version for c in chunks] == [0, 0, 1, 1]
     assert [c.first_frame for c in chunks] == [0, 10, 20, 30] and all(c.obs.shape == (10, n) for c in chunks)
     learner.close()
-
-
-def test_learner_recovers_chunks_lost_on_the_way_from_the_actors_resend_queryable():
-    """Seq 2 never arrives (a gap), seq 4 neither, and it was the newest (only the actor's status
-    shows it): both are fetched from the actor's resend queryable; seq 5, never kept, is given up."""
-    from po4ao.learner import service as learner_mod
-
-    net = FakeNetwork()
-    cal = _calibration()
-    plant = _Plant(net, cal)
-    n = plant.n_act
-    k = Keys(LOOP)
-    actor = FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP))
-    replay_pub = actor.publisher(k.replay, kind="reliable")
-    status_pub = actor.publisher(k.status("actor"), kind="reliable")
-
-    def chunk(seq: int) -> bytes:
-        return m.encode(m.ReplayChunk(loop=LOOP, seq=seq, episode=seq, first_frame=10 * seq, obs=np.full((10, n), seq, np.float32),
-                                      actions=np.zeros((10, n), np.float32), warmup=True, policy_version=0))
-
-    asked: list[bytes] = []
-    actor.queryable(k.replay_resend(actor.zid), lambda q: (asked.append(q), chunk(int(q)) if int(q) in (2, 4) else None)[1])
-    trainer = _StubTrainer(need=99)  # never trains: this is about the replay
-    with FakeBus(net, role="learner", cfg=BusConfig(loop=LOOP)) as bus:
-        svc = LearnerService(_cfg(), bus, k, trainer_factory=lambda *a: trainer)
-        thread, out = _start(svc)
-        assert actor.wait_alive(k.alive("learner"), timeout_s=10)
-        for seq in (0, 1, 3):
-            replay_pub.put(chunk(seq))
-        status_pub.put(m.encode(m.Status(loop=LOOP, service="actor", state="warmup", counters={"replay_chunks": 6}, message="")))
-        _until(lambda: svc.seq.recovered == 2 and svc.seq.abandoned == 0 and svc.seq.missing.keys() == {5}, 15)
-        replay_pub.put(chunk(4))  # the live copy of a recovered chunk, late: a duplicate
-        _until(lambda: svc.rejected.by_reason["duplicate"] == 1)
-        svc.seq.missing[5] = time.monotonic() - learner_mod.RECOVER_GIVE_UP_S - 1  # as if asked for in vain that long
-        _until(lambda: svc.seq.abandoned == 1, 5)
-        svc.stop.set()
-        thread.join(20)
-    s = out["summary"]
-    assert (s["replay_chunks"], s["seq_gaps"], s["chunks_recovered"], s["chunks_abandoned"], s["chunks_missing"]) == (5, 3, 2, 1, 0)
-    assert trainer.warm == 5 and {b"2", b"4", b"5"} <= set(asked)
-    actor.close()
 
 
 class _StubTrainer:
@@ -419,7 +419,7 @@ class _StubTrainer:
             self.other += 1
 
     def train_cycle(self):
-        time.sleep(0.01)
+        time.sleep(0.01)  # a training cycle takes time: the service runs while it trains
         self.version += 1
         return {"dynamics_loss": 0.5, "policy_loss": 1.5, "cycle_s": 0.01, "replay_frames": 10.0 * (self.warm + self.other)}
 
@@ -439,7 +439,7 @@ def test_learner_trains_after_warmup_publishes_versions_and_answers_latest():
     assert actor.get(k.policy_latest) == []
     trainer = _StubTrainer(need=2)
     with FakeBus(net, role="learner", cfg=BusConfig(loop=LOOP)) as bus:
-        svc = LearnerService(_cfg(), bus, k, max_versions=5, trainer_factory=lambda *a: trainer)
+        svc = LearnerService(_cfg(), bus, k, LearnerOptions(max_versions=5), trainer_factory=lambda *a: trainer)
         thread, out = _start(svc)
         assert actor.wait_alive(k.alive("learner"), timeout_s=10)
         assert actor.get(k.policy_latest) == []  # no reply before the first policy
@@ -457,3 +457,104 @@ def test_learner_trains_after_warmup_publishes_versions_and_answers_latest():
     assert [w.policy_version for w in got] == [1, 2, 3, 4, 5]
     assert float(got[-1].tensors["w"][0]) == 5.0
     actor.close()
+
+
+class _RealArchTrainer(_StubTrainer):
+    """A Trainer stand-in whose weights the actor's runner takes (the calibration's architecture);
+    its versions stop at `cap`."""
+
+    def __init__(self, weights: tuple[dict, dict], need: int, cap: int):
+        super().__init__(need)
+        self.weights, self.cap = weights, cap
+
+    def train_cycle(self):
+        time.sleep(0.01)  # a training cycle takes time: the service runs while it trains
+        self.version = min(self.version + 1, self.cap)
+        return {"dynamics_loss": 0.5, "policy_loss": 1.5, "cycle_s": 0.01}
+
+    def policy_message(self):
+        return self.weights
+
+
+def test_the_learners_recovery_and_version_numbering_keep_working_when_the_actors_status_is_never_received():
+    """The network never delivers the actor's Status; replay seq 2 is lost in transit, and so is seq 5,
+    the newest (no later chunk shows that one). The learner recovers both through the replay link
+    (the gap from seq 3, the trailing loss from the actor's ReplayHead) and, restarted without a
+    checkpoint, numbers its first version after the one the actor holds (its PolicyClient's answer)."""
+    from po4ao.actor.service import ActorService
+    from po4ao.common.control.networks import Policy, make_arch, modal_filter, policy_tensors
+
+    net = FakeNetwork()
+    cal = _calibration()
+    plant = _Plant(net, cal)
+    n = plant.n_act
+    k = Keys(LOOP)
+    cfg = _cfg()
+    hp = cfg.po4ao
+    arch = make_arch(cal.mask, hp.history, hp.filters, hp.action_clip)
+    policy = Policy(arch, modal_filter(cal.modal_basis, cal.n_controlled))
+    weights = arch, {name: np.zeros_like(t) if name.startswith("net.") else t for name, t in policy_tensors(policy).items()}
+    blocked = {"status": 0, "replay": []}
+    lose = {2, 5}
+
+    def drop(sample) -> bool:
+        if sample.key == k.status("actor"):
+            blocked["status"] += 1
+            return True
+        if sample.key == k.replay and (seq := m.decode(sample.payload, m.ReplayChunk, loop=LOOP).seq) in lose:
+            lose.discard(seq)  # lost once, on the way; the actor keeps it for resend
+            blocked["replay"].append(seq)
+            return True
+        return False
+
+    net.drop = drop
+    watcher = FakeBus(net, role="client", cfg=BusConfig(loop=LOOP))
+    statuses = watcher.subscribe(k.status("actor"), kind="fifo")
+    published = watcher.subscribe(k.policy, kind="fifo")
+    o = np.full(n, 1e-3, np.float32)
+    frame = 0
+
+    def episodes(count: int) -> None:
+        nonlocal frame
+        for _ in range(count * hp.episode_frames):
+            plant.obs(frame, o)
+            assert plant.cmd().frame == frame
+            frame += 1
+
+    with FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP)) as actor_bus:
+        actor = ActorService(cfg, actor_bus, k, ActorOptions(controller="po4ao"))
+        lbus1 = FakeBus(net, role="learner", cfg=BusConfig(loop=LOOP))
+        learner1 = LearnerService(cfg, lbus1, k, LearnerOptions(), trainer_factory=lambda *a: _RealArchTrainer(weights, 1, 3))
+        t1, out1 = _start(learner1)
+        assert watcher.wait_alive(k.alive("learner"), timeout_s=10)
+        ta, out_a = _start(actor)
+        assert watcher.wait_alive(k.alive_any("actor"), timeout_s=10)
+        episodes(6)  # seqs 0 .. 5 shipped, 2 and 5 lost on the way
+        rx = learner1.replay
+        _until(lambda: rx.counters.replay_chunks == 6 and not rx.seq.missing, 20)
+        _until(lambda: actor.policy.held == 3)  # learner 1 published versions 1 .. 3; the actor took them
+        learner1.stop.set()
+        t1.join(20)
+        lbus1.close()  # gone, with its latest queryable: only the actor knows version 3 now
+        s1 = out1["summary"]
+        assert blocked["replay"] == [2, 5] and s1["replay_chunks"] == 6 and s1["received_frames"] == 6 * hp.episode_frames
+        assert (s1["seq_gaps"], s1["chunks_recovered"], s1["chunks_abandoned"], s1["chunks_missing"]) == (2, 2, 0, 0)
+        assert actor.replay.counters.replay_resent == 2
+
+        with FakeBus(net, role="learner", cfg=BusConfig(loop=LOOP)) as lbus2:  # restarted, no checkpoint
+            learner2 = LearnerService(cfg, lbus2, k, LearnerOptions(max_versions=1),
+                                      trainer_factory=lambda *a: _RealArchTrainer(weights, 0, 10))
+            t2, out2 = _start(learner2)
+            t2.join(20)
+            assert not t2.is_alive()
+            versions = [(w.session, w.policy_version) for w in
+                        (m.decode(s.payload, m.PolicyWeights, loop=LOOP) for s in published.drain())]
+            assert versions == [(lbus1.zid, 1), (lbus1.zid, 2), (lbus1.zid, 3), (lbus2.zid, 4)], versions
+            s2 = out2["summary"]
+            assert s2["policy_version"] == 4 and s2["versions_published"] == 1 and s2["resumed_version"] == 0
+            _until(lambda: actor.policy.held == 4)  # newer than what it held: taken
+        actor.stop.set()
+        ta.join(20)
+    assert blocked["status"] >= 2 and statuses.try_recv() is None  # the actor spoke; nobody ever heard it
+    assert out_a["summary"]["replay_chunks"] == 6 and out_a["summary"]["weights_refused"] == 0
+    watcher.close()

@@ -1,0 +1,93 @@
+"""The policy link on the fake bus: the client's newest-first delivery and its counters, the held
+version it answers; the publisher's latest queryable and its numbering after the loop's newest."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from po4ao.common.config import BusConfig
+from po4ao.common.transport import messages as m
+from po4ao.common.transport.fakebus import FakeBus, FakeNetwork
+from po4ao.common.transport.keys import Keys
+from po4ao.common.transport.policy_link import PolicyClient, PolicyPublisher
+
+LOOP = "unit"
+ARCH = {"kind": "test", "n_act": 3}
+OTHER = {"kind": "test", "n_act": 4}
+
+
+def _tensors(version: int) -> dict:
+    return {"w": np.full(3, float(version), np.float32)}
+
+
+class _Runner:
+    """The runner's rule: newer than the newest taken, and of its architecture."""
+
+    def __init__(self):
+        self.taken: list[int] = []
+
+    def offer_weights(self, arch, tensors, version) -> bool:
+        if arch != ARCH or (self.taken and version <= self.taken[-1]):
+            return False
+        assert float(tensors["w"][0]) == version
+        self.taken.append(version)
+        return True
+
+
+def test_the_client_offers_the_newest_first_and_counts_every_message_once():
+    net = FakeNetwork()
+    k = Keys(LOOP)
+    with FakeBus(net, role="learner", cfg=BusConfig(loop=LOOP)) as lr, FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP)) as actor:
+        learner = PolicyPublisher(lr, k).start()
+        learner.publish(2, ARCH, _tensors(2))  # what a starting actor finds at learner/policy/latest
+        client, runner = PolicyClient(actor, k), _Runner()
+
+        def held() -> int:
+            (reply,) = lr.get(k.policy_held(actor.zid))
+            answer = m.decode(reply, m.PolicyHeld, loop=LOOP)
+            assert answer.session == actor.zid
+            return answer.policy_version
+
+        assert client.start() == 1 and client.waiting and held() == 0
+        client.deliver(runner.offer_weights)
+        assert runner.taken == [2] and held() == 2 and not client.waiting
+        # between two frames: an old one, a good one, a newer one of another architecture, garbage
+        pub = lr.publisher(k.policy, kind="reliable")
+        for version, arch in ((1, ARCH), (4, ARCH), (3, ARCH), (5, OTHER)):
+            pub.put(m.encode(m.PolicyWeights(loop=LOOP, policy_version=version, arch=arch, tensors=_tensors(version))))
+        pub.put(b"\x93\x01")
+        client.deliver(runner.offer_weights)
+        # 5 refused (architecture), 4 taken; 3 and 1 never offered: a newer one was taken
+        assert runner.taken == [2, 4] and held() == 4
+        client.deliver(runner.offer_weights)  # nothing waits: nothing happens
+        c = client.counters.status()
+        assert (c["weights_received"], c["weights_from_query"], c["weights_offered"], c["weights_refused"],
+                c["weights_superseded"], c["rejected_weights"], c["rejected_weights_msgpack"]) == (5, 1, 2, 1, 2, 1, 1)
+
+
+def test_the_publisher_answers_latest_and_numbers_after_the_newest_version_on_the_loop():
+    net = FakeNetwork()
+    k = Keys(LOOP)
+    with FakeBus(net, role="learner", cfg=BusConfig(loop=LOOP)) as a, FakeBus(net, role="learner", cfg=BusConfig(loop=LOOP)) as b, \
+            FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP)) as actor_bus:
+        first = PolicyPublisher(a, k).start()
+        assert a.get(k.policy_latest) == [] and first.newest_on_loop() == 0  # nothing anywhere yet
+        client, runner = PolicyClient(actor_bus, k), _Runner()
+        client.start()
+        first.publish(6, ARCH, _tensors(6))
+        first.publish(6, ARCH, _tensors(6), reannounce=True)  # a resumed version announced again: not counted
+        client.deliver(runner.offer_weights)
+        assert client.held == 6 and first.counters.versions_published == 1
+        (latest,) = actor_bus.get(k.policy_latest)
+        assert m.decode(latest, m.PolicyWeights, loop=LOOP).policy_version == 6
+        # another learner starting now sees 6 (the actor's, and the first learner's latest)
+        second = PolicyPublisher(b, k).start()
+        assert second.newest_on_loop() == 6
+        # the first learner goes: the actor's held version alone still says 6
+        a.close()
+        assert second.newest_on_loop() == 6
+        # its own latest does not count; a newer one taken by the actor does
+        second.publish(9, ARCH, _tensors(9))
+        assert second.newest_on_loop() == 6
+        client.deliver(runner.offer_weights)
+        assert second.newest_on_loop() == 9
