@@ -183,6 +183,10 @@ class PlantConfig:
     """Lockstep: never step faster than loop.loop_hz, so a learner trains as much per frame as on sky."""
     status_period_s: float = 1.0
     """Time between status messages [s]."""
+    inject_drop_fraction: float = 0.0
+    """Fault injection: share of the actor's commands the plant discards as if late, in bursts (seeded by plant.seed; lockstep and realtime) [-]."""
+    inject_drop_burst: int = 1
+    """Fault injection: the longest burst of discarded commands; each burst is 1 .. this many frames [frames]."""
 
 
 @dataclass
@@ -226,9 +230,11 @@ class PO4AOConfig:
     replay_episodes: int = 200
     """Policy episodes kept in the replay (oldest dropped first) [episodes]."""
     guard_factor: float = 5.0
-    """Divergence guard: integrator for the rest of the episode when obs power exceeds this x warm-up power [-]."""
+    """Divergence guard: integrator for the rest of the episode when obs power exceeds this x the reference (median of recent unguarded episodes, guard_reference_episodes) [-]."""
     guard_frames: int = 5
     """... for this many consecutive frames [frames]."""
+    guard_reference_episodes: int = 5
+    """The guard's reference power is the median observation power of this many recent episodes (warm-up or policy, not guarded) [episodes]."""
     seed: int = 0
     """Seed of network initialisation, sampling and exploration noise [-]."""
 
@@ -264,8 +270,18 @@ class Config:
             raise ConfigError(f"wfs.model must be 'fast' or 'diffractive', not {w.model!r}")
         if t.n_pupil_px % w.n_sub:
             raise ConfigError(f"telescope.n_pupil_px ({t.n_pupil_px}) must be a multiple of wfs.n_sub ({w.n_sub})")
+        if w.n_sub < self.dm.pupil_pitches - 1:
+            raise ConfigError(f"wfs.n_sub ({w.n_sub}) must be at least dm.pupil_pitches - 1 ({self.dm.pupil_pitches - 1:g}): "
+                              "fewer subapertures leave DM modes unseen and the loop diverges (measured with both "
+                              "optical models: 13 on PAPYRUS's 15 pitches diverges, 14 closes)")
         if self.plant.mode not in ("lockstep", "realtime"):
             raise ConfigError(f"plant.mode must be 'lockstep' or 'realtime', not {self.plant.mode!r}")
+        if not 0.0 <= self.plant.inject_drop_fraction < 1.0:
+            raise ConfigError(f"plant.inject_drop_fraction must be in [0, 1), not {self.plant.inject_drop_fraction}")
+        if self.plant.inject_drop_burst < 1:
+            raise ConfigError(f"plant.inject_drop_burst must be >= 1, not {self.plant.inject_drop_burst}")
+        if self.po4ao.guard_reference_episodes < 1:
+            raise ConfigError(f"po4ao.guard_reference_episodes must be >= 1, not {self.po4ao.guard_reference_episodes}")
         if self.loop.delay_frames < 1:
             raise ConfigError("loop.delay_frames must be >= 1 (a command cannot act on the frame it was computed from)")
         if not 0 < self.control.n_controlled_modes < self.dm.n_valid:

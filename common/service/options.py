@@ -183,7 +183,7 @@ def run_service(service: str, description: str, options_cls: type, body: Callabl
     with cli.stop_on_signals() as stop:
         try:
             summary = body(Invocation(cfg, opts, cli.bus_config_from_args(args), rerun, stop))
-        except OptionError as exc:  # found once the body looked (a core that does not exist, no GPU)
+        except (OptionError, config_mod.ConfigError) as exc:  # found once the body looked (no such core, no GPU, a model's sampling)
             print(f"{prog}: {exc}", file=sys.stderr)
             return 2
     if summary is None:

@@ -107,8 +107,43 @@ class GeometricPyramid(_PyramidBase):
         return q
 
 
+FIELD_SAMPLES_PER_PITCH = 2
+"""The diffractive model samples the pupil field at least this many times per DM actuator pitch [-]."""
+FOCAL_MARGIN_LAMBDA_OVER_D = 5.0
+"""Focal-plane field of view the diffractive model keeps beyond the modulation radius [lambda/D]."""
+
+
+def field_oversampling(n_sub: int, n_pupil_px: int, pupil_pitches: float, modulation_lambda_over_d: float) -> int:
+    """The factor u (a divisor of the phase samples per subaperture) by which the diffractive model
+    samples the pupil field more finely than the subapertures: the smallest u for which the field has
+    FIELD_SAMPLES_PER_PITCH samples per DM pitch and the focal plane (n_sub u / 2 lambda/D in each
+    direction) holds the modulation circle plus FOCAL_MARGIN_LAMBDA_OVER_D.
+
+    Why: sampled at the subapertures only, the field exp(i phi) aliases the DM's highest spatial
+    frequencies and the light the modulation throws past the focal plane's edge wraps onto the
+    opposite facet; on PAPYRUS's 15-pitch DM that made 16 subapertures (and 15, 18) diverge while 20
+    and 30 closed. Raises ConfigError when no divisor of n_pupil_px / n_sub is fine enough, naming
+    the nearest telescope.n_pupil_px that is."""
+    from po4ao.common.config import ConfigError
+
+    need = max(FIELD_SAMPLES_PER_PITCH * pupil_pitches, 2.0 * (modulation_lambda_over_d + FOCAL_MARGIN_LAMBDA_OVER_D))
+    p = n_pupil_px // n_sub
+    for u in range(1, p + 1):
+        if p % u == 0 and n_sub * u >= need - 1e-9:
+            return u
+    u_min = math.ceil((need - 1e-9) / n_sub)
+    raise ConfigError(
+        f"wfs.model 'diffractive' needs at least {need:g} field samples across the pupil ({FIELD_SAMPLES_PER_PITCH} per DM "
+        f"pitch: {FIELD_SAMPLES_PER_PITCH} x dm.pupil_pitches = {FIELD_SAMPLES_PER_PITCH * pupil_pitches:g}; a focal plane "
+        f"holding the modulation + {FOCAL_MARGIN_LAMBDA_OVER_D:g} lambda/D: {2.0 * (modulation_lambda_over_d + FOCAL_MARGIN_LAMBDA_OVER_D):g}); "
+        f"telescope.n_pupil_px = {n_pupil_px} gives at most {n_pupil_px} with wfs.n_sub = {n_sub}: "
+        f"use telescope.n_pupil_px = {n_sub * u_min} (or a multiple of it)")
+
+
 class DiffractivePyramid(_PyramidBase):
-    """Fourier-optics modulated pyramid (see module docstring): n_sub samples across the pupil, 2x padding."""
+    """Fourier-optics modulated pyramid (see module docstring): the field sampled u times per
+    subaperture across the pupil (`field_oversampling`), 2x padding, the detector binned back to
+    the subapertures."""
 
     def __init__(
         self,
@@ -117,13 +152,20 @@ class DiffractivePyramid(_PyramidBase):
         modulation_lambda_over_d: float,
         wavelength_m: float,
         n_modulation_points: int,
+        pupil_pitches: float,
     ):
         super().__init__(pupil, n_sub, modulation_lambda_over_d, wavelength_m)
-        n, M = n_sub, 2 * n_sub
+        self.u = field_oversampling(n_sub, pupil.n_px, pupil_pitches, modulation_lambda_over_d)
+        """Field samples per subaperture, across [-]."""
+        n = n_sub * self.u
+        M = 2 * n
         self.M = M
-        self.amplitude = np.sqrt(self.fill)
-        """Field amplitude of each binned pupil sample (sqrt of its illuminated fraction)."""
-        self._inv_count = np.where(self.fill > 0, 1 / np.maximum(self.fill * self.p**2, 1), 0.0)
+        self.p_field = self.p // self.u
+        """Phase samples per field sample, across [px]."""
+        fill = _block_sum(pupil.mask.astype(float), self.p_field) / self.p_field**2
+        self.amplitude = np.sqrt(fill)
+        """Field amplitude of each pupil-field sample (sqrt of its illuminated fraction)."""
+        self._inv_count = np.where(fill > 0, 1 / np.maximum(fill * self.p_field**2, 1), 0.0)
         j = np.arange(n)
         x = j[None, :] - (n - 1) / 2
         y = j[:, None] - (n - 1) / 2
@@ -144,14 +186,16 @@ class DiffractivePyramid(_PyramidBase):
         self._norm = 1.0 / (n_modulation_points * float(np.sum(self.amplitude**2)) * M * M)
 
     def intensity(self, opd: np.ndarray) -> np.ndarray:
-        """Detector-plane intensity summed over the modulation, (2n, 2n), as fractions of the flux."""
-        binned = _block_sum(np.where(self.pupil.mask, opd, 0.0), self.p) * self._inv_count
+        """Detector-plane intensity summed over the modulation, binned to the subapertures, (2 n_sub,
+        2 n_sub), as fractions of the flux."""
+        binned = _block_sum(np.where(self.pupil.mask, opd, 0.0), self.p_field) * self._inv_count
         phasor = np.exp((2j * np.pi / self.wavelength_m) * binned).astype(np.complex64)
         self._padded[:, self._sl, self._sl] = self._input * phasor
         f = scipy.fft.fft2(self._padded, workers=1, overwrite_x=False)
         f *= self._mask
         g = scipy.fft.ifft2(f, workers=1, overwrite_x=True, norm="forward")
-        return (g.real**2 + g.imag**2).sum(axis=0) * self._norm
+        img = (g.real**2 + g.imag**2).sum(axis=0) * self._norm
+        return _block_sum(img, self.u) if self.u > 1 else img
 
     def quadrants(self, opd: np.ndarray) -> np.ndarray:
         """Light in the four pupil images per valid subaperture (fractions of the flux), (4, n_valid)."""

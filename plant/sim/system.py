@@ -99,7 +99,8 @@ class AOSystem:
         if w.model == "fast":
             self.wfs = GeometricPyramid(self.pupil, w.n_sub, w.modulation_lambda_over_d, w.wavelength_m)
         else:
-            self.wfs = DiffractivePyramid(self.pupil, w.n_sub, w.modulation_lambda_over_d, w.wavelength_m, w.n_modulation_points)
+            self.wfs = DiffractivePyramid(self.pupil, w.n_sub, w.modulation_lambda_over_d, w.wavelength_m, w.n_modulation_points,
+                                          cfg.dm.pupil_pitches)
         self.detector = EMCCD(w.read_noise_e, w.emccd_excess_noise)
         self.photons = photons_per_frame(
             cfg.star.magnitude, cfg.star.zero_point_ph_s_m2_nm, w.band_nm, t.diameter_m, t.central_obstruction, w.throughput, self.dt_s
