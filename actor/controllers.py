@@ -1,6 +1,8 @@
-"""Controllers behind one small interface: `step(obs, previous_command) -> action a_t`.
+"""Controllers behind one small interface: `step(obs) -> action a_t`.
 
-The runner forms v_t = clip(leak v_(t-1) + a_t) and records the action actually applied. The
+The runner forms v_t = clip(leak v_(t-1) + a_t), v_(t-1) the DM's command, and records the DM's
+action (`po4ao.actor.rows`); it corrects the history's last action when the DM did not take the
+command as sent (`correct_action`). The
 integrator is the plant's law (po4ao.common.control.integrator); PO4AO keeps history ring buffers on the DM
 grid and runs the policy with one torch thread, in inference mode, on preallocated tensors.
 
@@ -52,6 +54,8 @@ class PO4AOController:
         self.index = torch.as_tensor(arch["mask_index"], dtype=torch.long)
         self.policy: Policy | None = None
         self.version = 0
+        self.trained_on = -1
+        """The policy's PolicyWeights.trained_on_episode (-1: none or unknown) [-]."""
         self.fast = bool(fast)
         self.winograd = bool(winograd)
         # fast path: im2col'd history rings + split inference (po4ao.actor.fastpolicy)
@@ -72,11 +76,12 @@ class PO4AOController:
             policy.fast_pack = PackedPolicy(policy)  # the fast path's layout, built here too
         return policy
 
-    def install(self, policy: Policy, version: int) -> bool:
+    def install(self, policy: Policy, version: int, trained_on: int = -1) -> bool:
         """Swap in a prepared policy if it is newer (microseconds: done at an episode boundary)."""
         if version <= self.version:
             return False
         self.policy = policy
+        self.trained_on = int(trained_on)
         self._inv_obs = 1.0 / float(policy.obs_scale)
         self._inv_act = 1.0 / float(policy.act_scale)
         self._act_scale = float(policy.act_scale)
@@ -85,10 +90,10 @@ class PO4AOController:
         self.version = version
         return True
 
-    def load(self, arch: dict[str, Any], tensors: dict[str, np.ndarray], version: int) -> bool:
+    def load(self, arch: dict[str, Any], tensors: dict[str, np.ndarray], version: int, trained_on: int = -1) -> bool:
         """prepare + install: take weights if newer and of the same architecture."""
         policy = self.prepare(arch, tensors) if version > self.version else None
-        return policy is not None and self.install(policy, version)
+        return policy is not None and self.install(policy, version, trained_on)
 
     def set_fast(self, fast: bool) -> None:
         """Switch between the fast path and the reference path, carrying the history over."""
@@ -130,6 +135,14 @@ class PO4AOController:
         k = self.k
         self._state[0, k + 1 : 2 * k] = self._state[0, k : 2 * k - 1].clone()
         self._flat[0, k].index_copy_(0, self.index, torch.from_numpy(np.asarray(action, dtype=np.float32)))
+
+    def correct_action(self, action: np.ndarray) -> None:
+        """The newest action in the history was not the DM's (a held or safe frame): replace it, in
+        place (no shift). Whatever was prepared from it is recomputed by the next step."""
+        if self._fast is not None:
+            self._fast.correct_action(action)
+            return
+        self._flat[0, self.k].index_copy_(0, self.index, torch.from_numpy(np.asarray(action, dtype=np.float32)))
 
     def prepare_next(self) -> bool:
         """Between frames (after push_action): precompute the next frame's history part of the

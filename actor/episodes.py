@@ -5,13 +5,28 @@
   stroke of 2 command units) in the first episode to 0 after the last;
 - policy: a_t = pi_theta(s_t) once weights exist (the integrator until then), new weights taken only
   at episode boundaries, only if newer and of the same architecture;
-- guard: when the observation power exceeds guard_factor x the last warm-up episode's for
-  guard_frames consecutive frames (or the policy's output is not finite), the integrator runs the
-  rest of the episode (recording goes on: those frames teach the model), and that policy version is
-  not tried again: the policy comes back with the next newer version (the learner publishes one
-  every cycle, trained on the episode that tripped the guard);
-- every episode becomes one `ReplayChunk` (obs, applied actions, warm-up, policy version): the
-  record is the message, its envelope (loop, session, seq) left for the `ReplaySender` to stamp.
+- the history follows the DM (`po4ao.actor.rows`): every Obs received enters it (`step` for the
+  answered one, `observe` for one received but skipped), with the DM's actions, and v_t =
+  clip(leak c_(t-1) + a_t) starts from the DM's command c_(t-1) (Obs.applied_command), never from
+  this actor's intent. A break (a frame gap, a new plant session) empties it: the integrator
+  answers until k + 1 consecutive frames are in (the state's k observations and k actions all
+  real; counted in `history_refill_frames`);
+- resume: weights offered before the first Obs (a policy exists at start) put the runner straight
+  into the policy phase (no warm-up episode), episodes numbered from the weights'
+  trained_on_episode + 1;
+- guard: when the observation power exceeds guard_factor x the reference for guard_frames
+  consecutive frames the policy answered (or its output is not finite), the integrator runs the
+  rest of the episode (recording goes on: those frames teach the model). Reference: the median
+  observation power of the last `guard_reference_episodes` episodes that were not guarded. The
+  version that tripped stays out, and so does any other, until weights with a newer version and
+  trained_on_episode >= the tripped episode are in;
+- every episode becomes one `ReplayChunk` (obs, the DM's actions, frames, flags, warm-up, policy
+  version), shipped once its last row is final (the next Obs came): the record is the message, its
+  envelope (loop, session, seq) left for the `ReplaySender` to stamp. An episode spans
+  `episode_frames` plant frames from its first row; its rows run to the last frame received (a gap
+  that crosses the end, or a new plant session, ends it early). `finish()` at stop closes the open
+  episode with its last row MISSING (its action is never known), if its other rows hold a
+  training window (k + 2 rows; shorter: dropped).
 
 It implements `po4ao.actor.runner.Runner` in full; the command law v_t = clip(leak v_(t-1) + a_t)
 is the integrator's (`po4ao.common.control.integrator.leaky_command`), whoever gives a_t.
@@ -19,57 +34,97 @@ is the integrator's (`po4ao.common.control.integrator.leaky_command`), whoever g
 
 from __future__ import annotations
 
-from typing import Any
+import logging
+from collections import deque
+from typing import Any, Callable
 
 import numpy as np
 
 from po4ao.common.config import Config
 from po4ao.common.control.integrator import leaky_command
 from po4ao.common.control.networks import make_arch, modal_filter, same_architecture
-from po4ao.common.transport.messages import ReplayChunk
+from po4ao.common.transport.messages import FLAG_INTEGRATOR, FLAG_MISSING, FLAG_POLICY, Obs, ReplayChunk
 
 from .controllers import IntegratorController, PO4AOController
+from .rows import DMFollower, dm_action
+
+log = logging.getLogger("po4ao.actor")
 
 FULL_STROKE = 2.0
 """Commands span [-1, 1]."""
+
+StateHook = Callable[[int, np.ndarray, np.ndarray, np.ndarray], None]
+"""(frame, obs history (k, n_act), action history (k, n_act), the policy's action (n_act,)): what
+the policy was fed at a frame it answered, newest first, raw units (tests and diagnostics)."""
 
 
 class EpisodeRunner:
     """PO4AO's runner (a `po4ao.actor.runner.Runner`): warm-up, policy, guard, one ReplayChunk per episode."""
 
-    def __init__(self, cfg: Config, mask: np.ndarray, modal_basis: np.ndarray, n_controlled: int):
+    def __init__(self, cfg: Config, mask: np.ndarray, modal_basis: np.ndarray, n_controlled: int, fast: bool = True):
         hp = cfg.po4ao
         self.hp = hp
         self.leak = cfg.control.leak
-        self.n_act = int(np.asarray(mask).sum())
+        self.k = int(hp.history)
+        self.n_act = n_act = int(np.asarray(mask).sum())
         self.arch = make_arch(mask, hp.history, hp.filters, hp.action_clip)
         self.filter = modal_filter(modal_basis, n_controlled)
         self.integrator = IntegratorController(cfg.control.gain)
-        self.po4ao = PO4AOController(self.arch)
+        self.po4ao = PO4AOController(self.arch, fast=fast)
         self.rng = np.random.default_rng(hp.seed + 1)
-        T = hp.episode_frames
-        self._obs = np.zeros((T, self.n_act), np.float32)
-        self._act = np.zeros((T, self.n_act), np.float32)
-        self.command = np.zeros(self.n_act)
-        self.episode = 0
-        self.frame = 0
-        self._t = 0
+        self.dm = DMFollower(n_act, self.leak)
+        T = self.T = hp.episode_frames
+        self._obs = np.zeros((T, n_act), np.float32)
+        self._act = np.zeros((T, n_act), np.float32)
+        self._flags = np.zeros(T, np.uint8)
+        self._got = np.zeros(T, bool)  # rows whose Obs came (the guard's power is over these)
+        self._n = 0  # rows of the open episode
         self._first_frame = 0
-        self._pending: tuple[Any, int] | None = None  # (prepared policy, version)
-        self._finished: ReplayChunk | None = None
+        self._expected = np.zeros(n_act, np.float32)  # the action of the last answer, as the DM would take it
+        self._expected_in = False  # ... already in the history (final only once the next Obs agrees)
+        self._v32 = np.zeros(n_act, np.float32)
+        self.episode = 0
+        """The open episode's number (episodes closed so far, unless resumed) [-]."""
+        self.warmup_end = hp.warmup_episodes
+        """Episodes before this one are warm-up (0 after a resume) [-]."""
+        self._started = False
+        self._pending: tuple[Any, int, int] | None = None  # (built policy, version, trained_on_episode)
+        self._finished: deque[ReplayChunk] = deque()
         self.guard_events = 0
         """Times the divergence guard fired [-]."""
         self.suspended_version = 0
-        """The policy version the guard took out of the loop (0: none): it waits for a newer one."""
+        """The policy version the guard took out of the loop (0: none) ..."""
+        self.tripped_episode = -1
+        """... in this episode (-1: none): the policy is back with a newer version trained on it."""
         self.guard_reason = ""
         """Why the guard last fired (for the service's log)."""
+        self._powers: deque[float] = deque(maxlen=hp.guard_reference_episodes)
         self.reference_power: float | None = None
-        self._start_episode()
+        """The guard's reference: median obs power of the last unguarded episodes (None before one) [DM units^2]."""
+        self.history_refill_frames = 0
+        """Frames the integrator answered while the policy waited for a full history [frames]."""
+        self.action_corrections = 0
+        """Answers the DM did not take as sent: the history's last action corrected (and the
+        prepared layer-1 part recomputed) [frames]."""
+        self.unshipped_rows = 0
+        """Rows of an episode open at stop too short to ship (no training window in it) [frames]."""
+        self.resumed_version = 0
+        """The policy version this runner started on, skipping warm-up (0: it did not resume) [-]."""
+        self.answered_by = self.integrator.name
+        """The law that answered the last step (the Cmd's `controller`)."""
+        self.answered_version = 0
+        """The policy version that answered it (0: the integrator) [-]."""
+        self.state_hook: StateHook | None = None
+        """Called with what the policy was fed, at each frame it answers (None: not at all)."""
+        self._guarded = False
+        self._over = 0
+        self._use_policy = False
+        self._sigma = self.noise_sigma(0)
 
     # -- state ---------------------------------------------------------------------------------------
     @property
     def phase(self) -> str:
-        return "warmup" if self.episode < self.hp.warmup_episodes else "policy"
+        return "warmup" if self.episode < self.warmup_end else "policy"
 
     @property
     def policy_version(self) -> int:
@@ -77,9 +132,17 @@ class EpisodeRunner:
 
     @property
     def controller(self) -> str:
-        if self._use_policy and not self._guarded:
+        """The law that answers the next frame (if it follows the last one)."""
+        if self._use_policy and not self._guarded and self.dm.run >= self.k:
             return self.po4ao.name
         return self.integrator.name
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """The runner's counters for the status: rows by flag, refill, corrections, resume, rows not shipped."""
+        return {**self.dm.counts(), "history_refill_frames": self.history_refill_frames,
+                "action_corrections": self.action_corrections, "resumed_version": self.resumed_version,
+                "unshipped_rows": self.unshipped_rows}
 
     def noise_sigma(self, episode: int) -> float:
         """Exploration-noise rms per actuator in warm-up episode `episode`, before the projection on
@@ -87,94 +150,188 @@ class EpisodeRunner:
         n = self.hp.warmup_episodes
         return self.hp.warmup_noise * FULL_STROKE * max(0.0, 1.0 - episode / n) if episode < n else 0.0
 
-    def _start_episode(self) -> None:
+    def _suspended(self) -> bool:
+        p = self.po4ao
+        return self.tripped_episode >= 0 and not (p.version > self.suspended_version and p.trained_on >= self.tripped_episode)
+
+    def _start_episode(self, frame: int) -> None:
         if self._pending is not None:
-            policy, version = self._pending
+            policy, version, trained_on = self._pending
             self._pending = None
-            self.po4ao.install(policy, version)
-        self._t = 0
+            self.po4ao.install(policy, version, trained_on)
+        if not self._started:
+            self._started = True
+            if self.po4ao.policy is not None:  # a policy exists at start: no second warm-up
+                self.episode = max(self.episode, self.po4ao.trained_on + 1)
+                self.warmup_end = 0
+                self.resumed_version = self.po4ao.version
+                log.info("resuming on policy version %d (trained on episodes up to %d): no warm-up, episodes from %d; "
+                         "the integrator answers until %d frames of history are in", self.po4ao.version,
+                         self.po4ao.trained_on, self.episode, self.k + 1)
+        if self.tripped_episode >= 0 and not self._suspended():
+            self.tripped_episode, self.suspended_version = -1, 0  # weights trained on the tripped episode are in
+        self._first_frame = frame
+        self._n = 0
         self._guarded = False
         self._over = 0
-        self._sigma = self.noise_sigma(self.episode)
-        self._use_policy = (self.phase == "policy" and self.po4ao.policy is not None
-                            and self.po4ao.version != self.suspended_version)
+        self._sigma = self.noise_sigma(self.episode) if self.phase == "warmup" else 0.0
+        self._use_policy = self.phase == "policy" and self.po4ao.policy is not None and not self._suspended()
 
     # -- the hot path --------------------------------------------------------------------------------
-    def step(self, obs: np.ndarray) -> np.ndarray:
-        """o_t -> v_t (full DM command)."""
-        self.po4ao.push_obs(obs)
+    def _arrive(self, obs: Obs) -> None:
+        """Obs t, answered or not: row t-1 final (the DM's action and flag), the episode boundary,
+        row t and o_t into the history."""
+        dm = self.dm
+        missed = dm.arrive(obs)
+        if self._n:  # the open episode's last row is now final
+            self._act[self._n - 1] = dm.action
+            self._flags[self._n - 1] = dm.flag
+        if missed == 0:  # the history goes on with the DM's action (what the last answer expected, or not)
+            if not self._expected_in:
+                self.po4ao.push_action(dm.action)
+            elif not np.array_equal(dm.action, self._expected):
+                self.po4ao.correct_action(dm.action)  # a held or safe row: the prepared step is stale
+                self.action_corrections += 1
+        self._expected_in = False
+        t = obs.frame
+        if missed < 0 or not self._n or t >= self._first_frame + self.T:
+            if self._n:
+                self._close_episode()
+            self._start_episode(t)
+        elif missed > 0:  # frames that never reached this actor: missing rows
+            rows = slice(self._n, t - self._first_frame)
+            self._obs[rows], self._act[rows], self._flags[rows], self._got[rows] = 0.0, 0.0, FLAG_MISSING, False
+        i = t - self._first_frame
+        self._obs[i] = obs.obs
+        self._act[i] = 0.0
+        self._flags[i] = FLAG_MISSING  # until the next Obs says what the DM did
+        self._got[i] = True
+        self._n = i + 1
+        self.po4ao.push_obs(self._obs[i])
+
+    def step(self, obs: Obs) -> np.ndarray:
+        """Obs t -> v_t (full DM command); may close an episode."""
+        self._arrive(obs)
+        o = self._obs[self._n - 1]
+        answer = FLAG_INTEGRATOR
         if self._use_policy and not self._guarded:
-            a = self.po4ao.step(obs)
-            if not np.all(np.isfinite(a)):  # broken weights: the integrator takes this frame and the episode
-                self._trip_guard("the policy's output is not finite")
-                a = self.integrator.step(obs)
-            elif self.reference_power is not None:
-                self._guard(obs)
+            if self.dm.run > self.k:
+                a = self.po4ao.step(o)
+                answer = FLAG_POLICY
+                if not np.all(np.isfinite(a)):  # broken weights: the integrator takes this frame and the episode
+                    self._trip_guard("the policy's output is not finite")
+                    a, answer = self.integrator.step(o), FLAG_INTEGRATOR
+                else:
+                    if self.state_hook is not None:
+                        self._feed_hook(obs.frame, a)
+                    if self.reference_power is not None:
+                        self._guard(o)
+            else:
+                self.history_refill_frames += 1
+                a = self.integrator.step(o)
         else:
-            a = self.integrator.step(obs)
+            a = self.integrator.step(o)
             if self._sigma > 0:
                 a = a + self.filter @ (self._sigma * self.rng.standard_normal(self.n_act))
-        v = leaky_command(self.command, a, self.leak)
-        applied = v - self.leak * self.command  # what the DM will really do (after the clamp)
-        self.command = v
-        self.po4ao.push_action(applied)
-        self._obs[self._t] = obs
-        self._act[self._t] = applied
-        self._t += 1
-        self.frame += 1
-        if self._t == self.hp.episode_frames:
-            self._close_episode()
+        c = self.dm.command  # the DM's command c_(t-1)
+        v = leaky_command(c.astype(np.float64), a, self.leak)
+        np.copyto(self._v32, v)  # as it goes out (float32): what the DM will take, if it takes it
+        self.po4ao.push_action(dm_action(self._v32, c, self.leak, self._expected))
+        self._expected_in = True
+        self.dm.answered(answer)
+        if answer == FLAG_POLICY:
+            self.answered_by, self.answered_version = self.po4ao.name, self.po4ao.version
+        else:
+            self.answered_by, self.answered_version = self.integrator.name, 0
         return v
+
+    def observe(self, obs: Obs) -> None:
+        """Obs t received but not answered (a newer one was waiting): into the history, no command."""
+        self._arrive(obs)
+
+    def _feed_hook(self, frame: int, a: np.ndarray) -> None:
+        k = self.k
+        s = self.po4ao.history_state().reshape(2 * k, -1)[:, self.po4ao.index].numpy()
+        self.state_hook(frame, s[:k].copy(), s[k:].copy(), np.array(a))
 
     def _guard(self, obs: np.ndarray) -> None:
         power = float(obs @ obs) / self.n_act
         self._over = self._over + 1 if power > self.hp.guard_factor * self.reference_power else 0
         if self._over >= self.hp.guard_frames:
-            self._trip_guard(f"observation power {power:.3g} above {self.hp.guard_factor:g} x the warm-up's "
+            self._trip_guard(f"observation power {power:.3g} above {self.hp.guard_factor:g} x the reference "
                              f"{self.reference_power:.3g} for {self._over} frames")
 
     def _trip_guard(self, reason: str) -> None:
-        """The integrator for the rest of the episode; this policy version stays out until a newer one."""
+        """The integrator for the rest of the episode; the policy waits for weights trained on this episode."""
         self.guard_reason = reason
         self._guarded = True
         self.guard_events += 1
         self.suspended_version = self.po4ao.version
+        self.tripped_episode = self.episode
 
     def _close_episode(self) -> None:
-        warm = self.phase == "warmup"
-        if warm and self.episode == self.hp.warmup_episodes - 1:
-            self.reference_power = float(np.mean(self._obs.astype(float) ** 2))  # the last, quietest warm-up episode
-        self._finished = ReplayChunk(  # the envelope is the sender's to stamp: an unstamped one cannot be encoded
-            loop="", episode=self.episode, first_frame=self._first_frame, obs=self._obs.copy(), actions=self._act.copy(),
-            warmup=warm, policy_version=self.po4ao.version if self._use_policy else 0)
+        n, warm = self._n, self.phase == "warmup"
+        if not self._guarded:
+            got = self._obs[:n][self._got[:n]].astype(np.float64)
+            self._powers.append(float(np.mean(got**2)))
+            self.reference_power = float(np.median(self._powers))
+        self._finished.append(ReplayChunk(  # the envelope is the sender's to stamp: an unstamped one cannot be encoded
+            loop="", episode=self.episode, first_frame=self._first_frame, obs=self._obs[:n].copy(),
+            actions=self._act[:n].copy(), frames=np.arange(self._first_frame, self._first_frame + n, dtype=np.int64),
+            flags=self._flags[:n].copy(), warmup=warm, policy_version=self.po4ao.version if self._use_policy else 0))
         self.episode += 1
-        self._first_frame = self.frame
-        self._start_episode()
+        self._n = 0
+
+    def finish(self) -> None:
+        """At stop: close the open episode, its last row MISSING (no Obs will say what the DM did), if
+        its final rows hold a training window (k + 2 rows); a shorter one is dropped (`unshipped_rows`)."""
+        if not self._n:
+            return
+        self.dm.rows[FLAG_MISSING] += 1
+        if self._n - 1 >= self.k + 2:
+            self._close_episode()
+        else:
+            self.unshipped_rows += self._n
+            self._n = 0
 
     # -- off the hot path ---------------------------------------------------------------------------
     def prepare_next(self) -> bool:
         """Between frames, once the command of this frame is out: precompute the policy's work that
         does not depend on the next observation (the first layer's history part), so that the next
         step() is left with the critical path only. Optional: step() gives the same commands whether
-        or not this was called (it then does the work itself). Nothing to do (False) while the
-        integrator answers (warm-up, no policy yet, guard)."""
-        if self._use_policy and not self._guarded:
+        or not this was called (it then does the work itself; and redoes it when the next Obs says
+        the DM did not take the command as sent). Nothing to do (False) while the integrator answers."""
+        if self._use_policy and not self._guarded and self._expected_in and self.dm.run >= self.k:
             return self.po4ao.prepare_next()
         return False
 
     def take_finished(self) -> ReplayChunk | None:
-        """The episode the last step closed (once), or None."""
-        rec, self._finished = self._finished, None
-        return rec
+        """The oldest episode closed and not taken yet, or None."""
+        return self._finished.popleft() if self._finished else None
 
-    def offer_weights(self, arch: dict[str, Any], tensors: dict[str, np.ndarray], version: int) -> bool:
-        """Keep newer weights of the same architecture for the next episode boundary (the policy is
-        built here, off the per-frame path; the boundary only swaps a reference)."""
+    def build_policy(self, arch: dict[str, Any], tensors: dict[str, np.ndarray]) -> Any | None:
+        """A policy built from weights (torch modules, the fast path's packed buffers: milliseconds),
+        None if of another architecture. Touches no runner state: any thread may call it."""
+        if not same_architecture(arch, self.arch):
+            return None
+        try:
+            return self.po4ao.prepare(arch, tensors)
+        except ValueError:
+            return None
+
+    def offer_policy(self, policy: Any, version: int, trained_on_episode: int = -1) -> bool:
+        """Keep a built policy for the next episode boundary if it is newer than the one in the loop
+        and the one waiting (microseconds: the boundary only swaps a reference)."""
         newest = max(self.po4ao.version, self._pending[1] if self._pending else 0)
-        if version <= newest or not same_architecture(arch, self.arch):
+        if version <= newest or policy is None:
             return False
-        policy = self.po4ao.prepare(arch, tensors)
-        if policy is None:
-            return False
-        self._pending = (policy, version)
+        self._pending = (policy, version, int(trained_on_episode))
         return True
+
+    def offer_weights(self, arch: dict[str, Any], tensors: dict[str, np.ndarray], version: int,
+                      trained_on_episode: int = -1) -> bool:
+        """build_policy + offer_policy, on the caller's thread."""
+        newest = max(self.po4ao.version, self._pending[1] if self._pending else 0)
+        if version <= newest:
+            return False
+        return self.offer_policy(self.build_policy(arch, tensors), version, trained_on_episode)

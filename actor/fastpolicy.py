@@ -189,6 +189,13 @@ class FastPolicy:
         torch.index_select(self._ext, 0, self._src, out=self._ring_act_slots[h])
         self._n_act += 1
 
+    def correct_action(self, action: np.ndarray) -> None:
+        """Replace the newest action in the ring (the DM did not take the one pushed); a history part
+        prepared from the old one is invalid from now on (act() recomputes it) [raw units]."""
+        self._ext_np[: self.n_act] = action
+        torch.index_select(self._ext, 0, self._src, out=self._ring_act_slots[self._head_act])
+        self._n_act += 1
+
     def load_history(self, state: torch.Tensor | np.ndarray) -> None:
         """Take a raw-unit state (1 or none, 2k, n, n) as PO4AOController's reference path keeps it."""
         s = torch.as_tensor(np.asarray(state, dtype=np.float32)).reshape(2 * self.k, self._P)

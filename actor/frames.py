@@ -32,8 +32,9 @@ class ActorCounters(Counters):
     late_frames: int = 0
     """Answered later than one frame period after the Obs was received [frames]."""
     skipped_obs: int = 0
-    """Obs left unanswered because a newer one was already waiting (realtime, behind), or overwritten
-    by newer ones in the subscription's ring before they were read [frames]."""
+    """Valid Obs left unanswered because a newer one was already waiting (realtime, behind; they
+    still enter the runner's history), or overwritten by newer ones in the subscription's ring
+    before they were read (missing rows) [frames]."""
     stale_obs: int = 0
     """Obs of a frame not newer than the last answered (duplicate or out of order) [frames]."""
     missed_frames: int = 0

@@ -16,24 +16,31 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from po4ao.common import config as config_mod
-from po4ao.common.control.integrator import Integrator
-from po4ao.common.transport.messages import ReplayChunk
+from po4ao.common.control.integrator import integrator_step
+from po4ao.common.transport.messages import FLAG_INTEGRATOR, FLAG_MISSING, Obs, ReplayChunk
 
 from .options import CONTROLLERS
+from .rows import DMFollower
 
 
 @runtime_checkable
 class Runner(Protocol):
-    """o_t -> v_t for the frame loop, plus what it needs between frames."""
+    """Obs_t -> v_t for the frame loop, plus what it needs between frames. Every Obs the actor
+    receives goes through it, in frame order: `step` for the one answered, `observe` for one
+    received but skipped; both follow the DM (`po4ao.actor.rows`): v_t from Obs.applied_command."""
 
     episode: int
-    """Episodes closed so far [-]."""
+    """The open episode's number [-]."""
     guard_events: int
     """Times the divergence guard handed the loop to the integrator [-]."""
     guard_reason: str
     """Why the guard last fired ('' before)."""
     suspended_version: int
     """The policy version the guard keeps out of the loop (0: none) [-]."""
+    answered_by: str
+    """The law that answered the last step (the Cmd's `controller`)."""
+    answered_version: int
+    """The policy version that answered the last step (0: none; the Cmd's `policy_version`) [-]."""
 
     @property
     def phase(self) -> str:
@@ -41,38 +48,55 @@ class Runner(Protocol):
 
     @property
     def controller(self) -> str:
-        """The law that answers the next frame: 'integrator' or 'po4ao' (the Cmd's `controller`)."""
+        """The law that answers the next frame: 'integrator' or 'po4ao'."""
 
     @property
     def policy_version(self) -> int:
         """The version of the policy in the loop (0: none) [-]."""
 
-    def step(self, obs: np.ndarray) -> np.ndarray:
-        """o_t (n_act,) -> the full DM command v_t (n_act,) [DM command units]; may close an episode."""
+    @property
+    def counters(self) -> dict[str, int]:
+        """The runner's status counters (rows by flag, history refill, ...)."""
+
+    def step(self, obs: Obs) -> np.ndarray:
+        """Obs t (decoded, accepted) -> the full DM command v_t (n_act,) [DM command units]; may close an episode."""
+
+    def observe(self, obs: Obs) -> None:
+        """Obs t received but not answered: it enters the history (no command); may close an episode."""
 
     def prepare_next(self) -> bool:
         """Between frames, after the command is out: the work that does not need the next
         observation; True if there was some. Optional for correctness: step gives the same command."""
 
     def take_finished(self) -> ReplayChunk | None:
-        """The episode the last step closed, once (its envelope unstamped), or None."""
+        """The oldest episode closed and not taken yet (its envelope unstamped), or None."""
 
-    def offer_weights(self, arch: dict[str, Any], tensors: dict[str, np.ndarray], version: int) -> bool:
-        """Keep these weights for the next episode boundary if they are newer and of this runner's
-        architecture; False (refused) otherwise."""
+    def finish(self) -> None:
+        """At stop: close the open episode (take_finished then returns it)."""
+
+    def build_policy(self, arch: dict[str, Any], tensors: dict[str, np.ndarray]) -> Any | None:
+        """A policy built from weights, on any thread (None: another architecture)."""
+
+    def offer_policy(self, policy: Any, version: int, trained_on_episode: int = -1) -> bool:
+        """Keep a built policy for the next episode boundary if it is newer; False (refused) otherwise."""
 
 
 class IntegratorRunner:
-    """The plain leaky integrator, forever, with the actor's `control.gain` / `control.leak`. No
-    learning: `take_finished` never returns an episode (no replay is shipped) and `offer_weights`
-    refuses every policy. Episodes are still counted every `po4ao.episode_frames` frames for the status."""
+    """The plain leaky integrator, forever, with the actor's `control.gain` / `control.leak`, from
+    the DM's command: v_t = clip(leak * Obs.applied_command - gain * o_t). No learning:
+    `take_finished` never returns an episode (no replay is shipped) and `offer_policy` refuses every
+    policy; the rows are followed and counted by flag all the same. Episodes are still counted every
+    `po4ao.episode_frames` answered frames for the status."""
 
     phase = "integrator"
     controller = "integrator"
     policy_version = 0
+    answered_by = "integrator"
+    answered_version = 0
 
     def __init__(self, cfg: config_mod.Config, n_act: int):
-        self.integrator = Integrator(n_act, cfg.control.gain, cfg.control.leak)
+        self.gain, self.leak = cfg.control.gain, cfg.control.leak
+        self.dm = DMFollower(n_act, self.leak)
         self.episode_frames = max(int(cfg.po4ao.episode_frames), 1)
         self.episode = 0
         self.guard_events = 0
@@ -80,13 +104,22 @@ class IntegratorRunner:
         self.suspended_version = 0
         self._in_episode = 0
 
-    def step(self, obs: np.ndarray) -> np.ndarray:
-        v = self.integrator.step(np.asarray(obs, dtype=float))
+    @property
+    def counters(self) -> dict[str, int]:
+        return self.dm.counts()
+
+    def step(self, obs: Obs) -> np.ndarray:
+        self.dm.arrive(obs)
+        v = integrator_step(obs.applied_command.astype(np.float64), obs.obs.astype(np.float64), self.gain, self.leak)
+        self.dm.answered(FLAG_INTEGRATOR)
         self._in_episode += 1
         if self._in_episode == self.episode_frames:
             self._in_episode = 0
             self.episode += 1
         return v
+
+    def observe(self, obs: Obs) -> None:
+        self.dm.arrive(obs)
 
     def prepare_next(self) -> bool:
         return False  # the integrator needs o_t: nothing to do ahead
@@ -94,7 +127,14 @@ class IntegratorRunner:
     def take_finished(self) -> None:
         return None
 
-    def offer_weights(self, arch: dict[str, Any], tensors: dict[str, np.ndarray], version: int) -> bool:
+    def finish(self) -> None:
+        if self.dm.frame >= 0:
+            self.dm.rows[FLAG_MISSING] += 1  # the last row: no Obs will say what the DM did
+
+    def build_policy(self, arch: dict[str, Any], tensors: dict[str, np.ndarray]) -> None:
+        return None
+
+    def offer_policy(self, policy: Any, version: int, trained_on_episode: int = -1) -> bool:
         return False
 
 

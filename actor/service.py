@@ -5,13 +5,16 @@ Wiring: the calibration link (the plant's mask, modal basis, rate), the frames l
 policy link's receiving end (`PolicyClient`), the runner (`po4ao.actor.runner`: PO4AO's
 `EpisodeRunner` or the plain `IntegratorRunner`), the counters and the status.
 
-Every frame it takes the newest `Obs` from `plant/obs`, the runner computes the full DM command v_t,
-and the `Cmd` goes out on `actor/cmd`; obs-received -> cmd-published and the runner's step time
-go into preallocated rings (`LatencyRing`). Off that timed path, between frames: the runner's
-work that does not need the next observation, the episode it closed (one `ReplayChunk`, handed
-to the replay sender's thread) and the weights that came (decoded on the bus's thread, offered
-to the runner, which swaps them in only at an episode boundary, only if newer and of the same
-architecture). Status (~1 Hz) comes from its own thread.
+Every frame it takes the newest `Obs` from `plant/obs` (older ones still waiting enter the runner's
+history first, `Runner.observe`: a skipped frame's observation is part of the next state), the
+runner computes the full DM command v_t from the DM's (`Runner.step`), and the `Cmd` goes out on
+`actor/cmd`; obs-received -> cmd-published and the runner's step time go into preallocated rings
+(`LatencyRing`). Off that timed path, between frames: the runner's work that does not need the
+next observation, the episodes it closed (one `ReplayChunk` each, handed to the replay sender's
+thread) and the weights that came (decoded on the bus's thread, built on the policy link's
+builder thread, handed to the runner, which swaps them in only at an episode boundary, only if
+newer). At stop the open episode is closed and shipped, its last row MISSING. Status (~1 Hz)
+comes from its own thread.
 """
 
 from __future__ import annotations
@@ -69,7 +72,7 @@ class ActorService:
         self.placement = placement or {}
         self.counters = ActorCounters()
         self.replay = ReplaySender(bus, keys, logger=log)
-        self.policy = PolicyClient(bus, keys, logger=log)
+        self.policy = PolicyClient(bus, keys, build=lambda arch, tensors: self.runner.build_policy(arch, tensors), logger=log)
         self.frame_log = FrameLog(recorder or Recorder("actor", None), cfg.po4ao.episode_frames)
         self.latency = LatencyRing(LATENCY_RING)
         self.step_time = LatencyRing(LATENCY_RING)
@@ -95,6 +98,7 @@ class ActorService:
                 self._answer_frames(obs_sub, cmd_pub)
             finally:
                 self.state = "stopping"
+                self.policy.close()
                 self.frame_log.close()
                 self.replay.close()
             self.state = "stopped"
@@ -121,7 +125,8 @@ class ActorService:
         if self.learning:
             self.replay.start()
             if self.policy.start():
-                self.policy.deliver(self.runner.offer_weights)
+                self.policy.settle()  # built here, before the first frame: the runner resumes on it
+                self.policy.deliver(self.runner.offer_policy)
             else:
                 log.info("no policy from %s yet (no learner, or none published): starting on warm-up", k.policy_latest)
             if self.opts.wait_learner > 0:
@@ -158,7 +163,7 @@ class ActorService:
     # -- the frame loop ---------------------------------------------------------------------------
     def _answer_frames(self, obs_sub, cmd_pub) -> None:
         runner, gate, commands, c, policy, rr = self.runner, self.gate, self.commands, self.counters, self.policy, self.frame_log
-        offer, lat_add, step_add, clock = runner.offer_weights, self.latency.add, self.step_time.add, time.perf_counter_ns
+        offer, lat_add, step_add, clock = runner.offer_policy, self.latency.add, self.step_time.add, time.perf_counter_ns
         period_ns, limit, rr_on = self._period_ns, self.opts.frames, rr.enabled
         guard_events, in_loop, overwritten = runner.guard_events, runner.policy_version, obs_sub.dropped
         gc.collect()
@@ -168,21 +173,22 @@ class ActorService:
             if sample is None:
                 policy.deliver(offer)  # no frame in flight: a good moment to take weights in
                 continue
-            while (newer := obs_sub.try_recv()) is not None:  # behind (realtime): answer the newest frame only
+            t0 = clock()
+            while (newer := obs_sub.try_recv()) is not None:  # behind (realtime): answer the newest frame only,
+                if (skipped := gate.accept(sample.payload)) is not None:  # the older ones enter the history first
+                    runner.observe(skipped)
+                    c.skipped_obs += 1  # (a refused one is counted by the gate, once)
                 sample = newer
-                c.skipped_obs += 1
             if obs_sub.dropped != overwritten:  # the ring overwrote older ones before they were read: skipped too
                 c.skipped_obs += obs_sub.dropped - overwritten
                 overwritten = obs_sub.dropped
-            t0 = clock()
             obs = gate.accept(sample.payload)
             if obs is None:
                 continue
-            # who answers this frame: read before the step, which may end the episode and switch the policy
-            version, controller = runner.policy_version, runner.controller
             t1 = clock()
-            v = runner.step(obs.obs.copy())  # writable and the runner's to keep (decoded arrays are read-only)
+            v = runner.step(obs)
             t2 = clock()
+            version, controller = runner.answered_version, runner.answered_by
             cmd_pub.put(commands.encode(c.frames, obs.frame, v, version, controller))
             t3 = clock()
             lat_add(t3 - t0)
@@ -191,7 +197,7 @@ class ActorService:
                 c.late_frames += 1
             c.frames += 1
             # off the timed path: the policy's work that does not need the next observation (unless
-            # that one is already waiting: then step does it), rerun, the episode step closed, weights
+            # that one is already waiting: then step does it), rerun, the episode closed, weights
             if not len(obs_sub):
                 runner.prepare_next()
             if rr_on:
@@ -202,26 +208,35 @@ class ActorService:
             if runner.policy_version != in_loop:  # a new policy took over at this boundary
                 in_loop = runner.policy_version
                 c.policy_swaps += 1
-            if (chunk := runner.take_finished()) is not None:
-                self.replay.ship(chunk)
-            if rr_on and (chunk is not None or rr.full):
+            shipped = self._ship_finished()
+            if rr_on and (shipped or rr.full):
                 rr.flush()
             if policy.waiting:
                 policy.deliver(offer)
         gc.unfreeze()
+        runner.finish()  # the open episode, its last row missing: no Obs will finalise it
+        self._ship_finished()
+
+    def _ship_finished(self) -> int:
+        n = 0
+        while (chunk := self.runner.take_finished()) is not None:
+            self.replay.ship(chunk)
+            n += 1
+        return n
 
     def _log_guard(self, frame: int) -> None:
         r = self.runner
         log.warning("divergence guard at frame %d: %s; the integrator runs the rest of episode %d and policy "
-                    "version %d stays out of the loop until a newer one arrives (guard events: %d)",
-                    frame, r.guard_reason, r.episode, r.suspended_version, r.guard_events)
+                    "version %d stays out of the loop until a newer one trained on episode %d arrives (guard events: %d)",
+                    frame, r.guard_reason, r.episode, r.suspended_version, r.episode, r.guard_events)
 
     # -- status -----------------------------------------------------------------------------------
     def status(self, last: int | None = STATUS_WINDOW) -> dict[str, float]:
         """The Status counters: the frame loop's, the links', the runner's and the latencies [us]."""
         r = self.runner
         runner = {"episodes": r.episode if r else 0, "policy_phase": int(r is not None and r.phase == "policy"),
-                  "policy_version": r.policy_version if r else 0, "guard_events": r.guard_events if r else 0}
+                  "policy_version": r.policy_version if r else 0, "guard_events": r.guard_events if r else 0,
+                  **(r.counters if r else {})}
         times = {**self.latency.stats_us("latency_us", last), **self.step_time.stats_us("step_us", last)}
         if self.latency.n:
             times["latency_us_max_ever"] = self.latency.max_ns / 1e3

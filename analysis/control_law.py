@@ -23,8 +23,9 @@ all actuators H is rank deficient; on the interior actuators it is (nearly) full
 
 Samples. Rows are timesteps t of the evaluation window (t >= stats_from + max(L - 1, 1)) whose
 window t - max(L - 1, 1) .. t holds consecutive frame numbers (no missing frame), with
-safe_mode = 0 at t and t - 1 (a command of the plant's internal integrator is not the controller's)
-and no clamped command (|v_t| < 1 on the fitted actuators: the clamp is not linear). The last
+safe_mode = 0 at t and t - 1 (a command of the plant's internal integrator is not the controller's;
+from telemetry that says what each command was, `plant/command_source`, a held command, which
+answered an earlier frame, is excluded alike) and no clamped command (|v_t| < 1 on the fitted actuators: the clamp is not linear). The last
 `samples` such rows are used (all of them if fewer).
 
 Solver. Columns of X are scaled to unit norm (so `rcond` is relative and the lags weigh alike),
@@ -52,6 +53,8 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 from scipy import ndimage
+
+from po4ao.common.transport.messages import APPLIED_SOURCES
 
 log = logging.getLogger("po4ao.analysis")
 
@@ -393,8 +396,17 @@ def from_telemetry(t: Any, *, lags: int = DEFAULT_LAGS, samples: int | None = DE
     a = arrays if arrays is not None else read_arrays(t)
     leak = float(t.config().control.leak)
     return estimate(a["obs"], a["command"], leak, a["mask"], lags=lags, samples=samples,
-                    frame=t.series["frame"], safe_mode=t.series["safe_mode"], start=t.stats_from,
+                    frame=t.series["frame"], safe_mode=not_own_command(t), start=t.stats_from,
                     interior_depth=interior_depth, rcond=rcond, solver=solver)
+
+
+def not_own_command(t: Any) -> np.ndarray:
+    """(T,) bool: frames whose command was not the controller's answer to that frame: safe mode, and,
+    where the telemetry has `command_source`, a held command (a missed tick, a dropped command)."""
+    out = np.asarray(t.series["safe_mode"]) != 0
+    if "command_source" in t.series:
+        out = out | (np.asarray(t.series["command_source"]) == APPLIED_SOURCES.index("held"))
+    return out
 
 
 def read_arrays(t: Any) -> dict[str, np.ndarray]:

@@ -20,11 +20,24 @@ REPORT_LAGS = 2
 REPORT_WEIGHT_LAGS = 10
 """Lags of the report's second fit, for the lag weights W(k) (`po4ao analyze` goes to 18 by default;
 10 keeps the report of a PAPYRUS run to a few seconds per controller)."""
+WINDOW_REASONS = ("held", "safe", "missing", "gap")
+"""Why the learner rejects a training window (its `windows_rejected_<reason>` counters), in the report's order."""
+
+
+def learner_windows(summary: Mapping[str, Any] | None) -> dict[str, int | None]:
+    """The learner's rejected training windows from its summary: `windows_rejected` and
+    `windows_rejected_<reason>` (WINDOW_REASONS first, then any other reason it reports); None
+    for each where the summary lacks it (no learner, or one that does not count them)."""
+    summary = summary or {}
+    keys = ["windows_rejected", *(f"windows_rejected_{r}" for r in WINDOW_REASONS)]
+    keys += sorted(k for k in summary if k.startswith("windows_rejected_") and k not in keys)
+    return {k: int(summary[k]) if isinstance(summary.get(k), (int, float)) else None for k in keys}
 
 
 def write_report(run_dir: str | Path, telemetry: Mapping[str, str | Path | Telemetry],
                  learner_history: Sequence[Mapping[str, Any]] | None = None, meta: Mapping[str, Any] | None = None,
-                 reference: str = "integrator", candidate: str = "po4ao") -> dict[str, Any]:
+                 reference: str = "integrator", candidate: str = "po4ao",
+                 learner_summaries: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
     """Compare the controllers, draw the figures, write `run_dir/report.md`; return the summary.
 
     Parameters
@@ -34,10 +47,14 @@ def write_report(run_dir: str | Path, telemetry: Mapping[str, str | Path | Telem
     learner_history : the learner's per-cycle records (cycle, version, t_s [s], dynamics_loss,
         policy_loss, cycle_s [s], replay_frames, pretraining), for the learning curve
     meta : free-form protocol facts printed in the report (frames, eval_from, loop, command, ...)
+    learner_summaries : {label: that controller's learner summary (services/learner-<label>.json)},
+        for its rejected training windows (`learner_windows`); labels without one get None
 
     Returns
     -------
-    The `compare` summary (JSON-serialisable) plus "figures": {name: path relative to run_dir} and
+    The `compare` summary (JSON-serialisable), each controller with its frame accounting
+    (answered_frames, held_frames, safe_mode_frames, dropped_frames, injected_drops) and the
+    learner's windows_rejected[_<reason>] (None without a learner), plus "figures": {name: path relative to run_dir} and
     "control_law": {label: `control_law.summary` of the 2-lag estimate C^ = H^s H^+ on the fully
     illuminated actuators, with the 10-lag weights under "lag_weights_fit"} (labels without obs /
     command telemetry are left out; see `po4ao.analysis.control_law`).
@@ -49,6 +66,8 @@ def write_report(run_dir: str | Path, telemetry: Mapping[str, str | Path | Telem
     summary = compare(runs, reference, candidate)
     fig_dir = run_dir / FIGURES_DIR
     per = summary["controllers"]
+    for label, m in per.items():
+        m.update(learner_windows((learner_summaries or {}).get(label)))
     first = next(iter(runs.values()))
     try:
         laws, wlaws, skipped = cl.fit_all(runs, lags=REPORT_LAGS, weight_lags=REPORT_WEIGHT_LAGS)
@@ -156,7 +175,19 @@ def _markdown(s: dict[str, Any], first: Telemetry, meta: Mapping[str, Any], capt
         lines.append(f"Best integrator of the gain scan: `{s['best_integrator']}` "
                      f"({_fmt(per[s['best_integrator']]['residual_nm_rms'], '.1f')} nm rms); {candidate} closes "
                      f"{_fmt(s['gap_closed_vs_best'], '.1f', 100)} % of its gap to the oracle.")
-    lat = [(k, m) for k, m in per.items() if "latency_us_p50" in m or "dropped_frames" in m]
+    lines += ["", "What drove the DM over the whole run (the plant's telemetry: the actor's command for the frame, "
+              "an earlier one held after a missed tick or a dropped command, the plant's integrator in safe mode; "
+              "dropped: ticks a live actor missed and commands fault injection discarded, injected: those "
+              "discarded) and the training windows the learner rejected (a frame in it held, safe, missing, or "
+              "a gap in its frames):", "",
+              "| method | answered | held | safe mode | dropped | injected | windows rejected | "
+              + " | ".join(f"rejected: {r}" for r in WINDOW_REASONS) + " |",
+              "| --- |" + " ---: |" * (6 + len(WINDOW_REASONS))]
+    for k, m in per.items():
+        cells = [m.get(c) for c in ("answered_frames", "held_frames", "safe_mode_frames", "dropped_frames", "injected_drops",
+                                     "windows_rejected", *(f"windows_rejected_{r}" for r in WINDOW_REASONS))]
+        lines.append(f"| {k} | " + " | ".join("-" if c is None else str(c) for c in cells) + " |")
+    lat = [(k, m) for k, m in per.items() if "latency_us_p50" in m or m.get("dropped_frames") is not None]
     if lat:
         lines += ["", "Loop timing as the plant measured it (obs published -> command taken), over the whole run "
                   "and over the evaluation window:", "",

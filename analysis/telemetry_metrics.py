@@ -21,12 +21,17 @@ import scipy.signal
 from po4ao.common import config as config_mod
 from po4ao.common import metrics
 from po4ao.common.telemetry import FORMAT
+from po4ao.common.transport.messages import APPLIED_SOURCES
 
 log = logging.getLogger("po4ao.analysis")
 
 _SERIES = ("frame", "residual_nm", "open_loop_nm", "oracle_nm", "strehl", "n_saturated", "safe_mode", "policy_version")
+OPTIONAL_SERIES = ("command_source", "command_frame", "injected_drop")
+"""Per-frame series loaded when the file has them (what each command was, which frame it answered,
+an injected drop: files of older plants lack them)."""
 PASSTHROUGH_KEYS = ("latency_us_p50", "latency_us_p99", "latency_us_max", "dropped_frames", "stale_cmds",
-                    "rejected_cmds", "cmd_frames", "frames_per_s", "saturation_fraction", "mode",
+                    "rejected_cmds", "cmd_frames", "held_frames", "injected_drops", "frames_per_s",
+                    "saturation_fraction", "mode",
                     "window_frames", "window_dropped_frames", "window_policy_frames",
                     "window_latency_us_p50", "window_latency_us_p99", "window_latency_us_max")
 """Keys of the plant's summary copied as they are into a controller's metrics (when present)."""
@@ -55,7 +60,8 @@ class Telemetry:
     its bus counters: latency, dropped frames, rejected commands)."""
     series: dict[str, np.ndarray]
     """Per-frame 1-D series (T,): frame, residual_nm [nm], open_loop_nm [nm], oracle_nm [nm], strehl,
-    n_saturated, safe_mode, policy_version."""
+    n_saturated, safe_mode, policy_version; and, when the file has them, command_source (index in
+    APPLIED_SOURCES), command_frame [frames], injected_drop."""
     residual_modes_nm: np.ndarray
     """True residual on the KL modes (T, n_modes) [nm]; modes 0 and 1 are tip and tilt."""
     long_exposure: np.ndarray
@@ -124,7 +130,7 @@ def load(path: str | Path) -> Telemetry:
             delay_frames=int(a.get("delay_frames", -1)),
             stats_from=int(a.get("stats_from", 0)),
             plant_summary=summary,
-            series={k: p[k][()] for k in _SERIES},
+            series={k: p[k][()] for k in (*_SERIES, *(k for k in OPTIONAL_SERIES if k in p))},
             residual_modes_nm=p["residual_modes_nm"][()],
             long_exposure=p["long_exposure"][()],
             diffraction_limited=p["diffraction_limited"][()],
@@ -143,8 +149,8 @@ def controller_metrics(t: Telemetry) -> dict[str, Any]:
         the long exposure [fraction of flux]), residual_nm_rms, oracle_nm_rms, open_loop_nm_rms,
         tip_tilt_nm_rms (modes 0 and 1 together) [nm], modal_variance (mean square per KL mode, list [nm^2]),
         frames, eval_frames, stats_from, safe_mode_frames (whole run), safe_mode_frames_eval,
-        policy_frames_eval (frames commanded by a policy version > 0), plus the plant summary's
-        latency / drop counters when present.
+        policy_frames_eval (frames commanded by a policy version > 0), the frames by what drove the
+        DM (`frame_accounting`), plus the plant summary's latency / drop counters when present.
     """
     s = {k: t.eval(v) for k, v in t.series.items()}
     modes = t.eval(t.residual_modes_nm)
@@ -168,7 +174,30 @@ def controller_metrics(t: Telemetry) -> dict[str, Any]:
     for k in PASSTHROUGH_KEYS:
         if k in t.plant_summary:
             out[k] = t.plant_summary[k]
+    out.update(frame_accounting(t))
     return out
+
+
+def frame_accounting(t: Telemetry) -> dict[str, int | None]:
+    """What drove the DM, frames over the whole run: answered_frames (the actor's command for that
+    frame), held_frames (an earlier one held), safe_mode_frames, dropped_frames (realtime ticks a live
+    actor missed and injected drops: the plant's count), injected_drops (commands fault injection
+    discarded). From the per-frame telemetry where it has `command_source` / `injected_drop`, else
+    from the plant's summary; None where neither says."""
+    s, summary = t.series, t.plant_summary
+
+    def known(key: str) -> int | None:
+        return int(summary[key]) if key in summary else None
+
+    if "command_source" in s:
+        src = np.asarray(s["command_source"])
+        answered = int(np.sum(src == APPLIED_SOURCES.index("actor")))
+        held = int(np.sum(src == APPLIED_SOURCES.index("held")))
+    else:
+        answered, held = known("cmd_frames"), known("held_frames")
+    injected = int(np.sum(s["injected_drop"] != 0)) if "injected_drop" in s else known("injected_drops")
+    return {"answered_frames": answered, "held_frames": held, "safe_mode_frames": int(np.sum(s["safe_mode"] != 0)),
+            "dropped_frames": known("dropped_frames"), "injected_drops": injected}
 
 
 def modal_psd(modes_nm: np.ndarray, fs: float, modes: tuple[int, ...] | None = None,

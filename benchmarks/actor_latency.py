@@ -13,7 +13,7 @@ optimised variants run interleaved, frame by frame, so that they share the machi
   critical path from a pushed o_t to a_t;
 - `prepare_next`: the optimised path's between-frames work (the first layer's history part), off
   the critical path;
-- `runner`: EpisodeRunner.step(o_t) in the policy phase, o_t -> v_t: history push, policy, the
+- `runner`: EpisodeRunner.step(Obs_t) in the policy phase, o_t -> v_t: history push, policy, the
   leaky command v_t = clip(leak v_(t-1) + a_t), the episode recording: the actor's whole compute
   per frame (the service adds decode + encode + publish, ~50-100 us, see its status). Naive: the
   controller's reference path (`set_fast(False)`); optimised: the fast path, with
@@ -45,6 +45,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from po4ao.actor.episodes import EpisodeRunner  # noqa: E402
+from po4ao.common.transport.messages import Obs  # noqa: E402
 from po4ao.actor.fastpolicy import FastPolicy  # noqa: E402
 from po4ao.actor.placement import place_actor  # noqa: E402
 from po4ao.common.service.affinity import available_cpus  # noqa: E402
@@ -123,7 +124,7 @@ def measure(history: int, filters: int, frames: int, rng: np.random.Generator,
                 t["prepare_next"][j] = t5 - t4
 
     # the runner's whole step, policy phase: reference path vs fast path (+ prepare_next between frames)
-    runners = []
+    runners, dms = [], []
     for fast_path in (False, True):
         runner = EpisodeRunner(cfg, mask, basis, N_CONTROLLED)
         runner.po4ao.set_fast(fast_path)
@@ -131,27 +132,47 @@ def measure(history: int, filters: int, frames: int, rng: np.random.Generator,
             runner.po4ao.winograd = True
             runner.po4ao.set_fast(False)
             runner.po4ao.set_fast(True)
-        assert runner.offer_weights(arch, tensors, 1)
-        for i in range(EPISODE):  # episode 0 (warm-up): integrator; the policy from episode 1
-            runner.step(obs[i])
+        assert runner.offer_weights(arch, tensors, 1)  # before the first Obs: resumes on it, no warm-up
+        dm = _DM(runner.n_act)
+        for i in range(EPISODE):  # the history refill (integrator), then the policy
+            dm.take(runner.step(dm.obs(obs[i])))
         assert runner.controller == "po4ao", runner.controller
         runners.append(runner)
-    naive, opt = runners
+        dms.append(dm)
+    (naive, opt), (dm_naive, dm_opt) = runners, dms
     for i in range(300 + frames):
-        o = obs[i]
+        o_naive, o_opt = dm_naive.obs(obs[i]), dm_opt.obs(obs[i])  # the Obs as decoded (untimed)
         t0 = clock()
-        naive.step(o)
+        v = naive.step(o_naive)
         t1 = clock()
+        dm_naive.take(v)
         naive.take_finished()
         t2 = clock()
-        opt.step(o)
+        v = opt.step(o_opt)
         t3 = clock()
+        dm_opt.take(v)
         opt.prepare_next()
         opt.take_finished()
         if i >= 300:
             t["runner_naive"][i - 300] = t1 - t0
             t["runner_fast"][i - 300] = t3 - t2
     return {name: percentiles(v) for name, v in t.items() if name in variants or name not in ("traced", "compiled")}
+
+
+class _DM:
+    """The plant's Obs for a runner driven directly: the DM takes every command, the next Obs says so."""
+
+    def __init__(self, n_act: int):
+        self.frame, self.c = 0, np.zeros(n_act, np.float32)
+
+    def obs(self, o: np.ndarray) -> Obs:
+        return Obs(loop="bench", session="b", frame=self.frame, obs=np.asarray(o, np.float32), residual_nm=0.0,
+                   safe_mode=False, applied_command=self.c, applied_source="actor" if self.frame else "none",
+                   applied_frame=self.frame - 1)
+
+    def take(self, v: np.ndarray) -> None:
+        self.c = v.astype(np.float32)
+        self.frame += 1
 
 
 def main() -> None:

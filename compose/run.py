@@ -232,19 +232,31 @@ class Experiment:
         finally:
             self.fleet.close()
 
+    def learner_summaries(self) -> dict[str, dict[str, Any]]:
+        """{label: its learner's summary (services/learner-<label>.json)} for the phases that had one
+        that could be read (the report's learning curve and rejected training windows)."""
+        out = {}
+        for label in self.record["phases"]:
+            path = self.out / "services" / f"learner-{label}.json"
+            try:
+                out[label] = json.loads(path.read_text())
+            except FileNotFoundError:
+                continue
+            except (OSError, ValueError) as exc:  # a learner killed while writing: the report goes on without it
+                log.warning("%s: not read (%s)", path, exc)
+        return out
+
     def analyse(self) -> dict[str, Any]:
         from po4ao.analysis.report import write_report
 
         telemetry = {label: self.telemetry_path(label) for label in self.record["phases"]}
-        history = None
-        learner_json = self.out / "services" / f"learner-{PO4AO}.json"
-        if learner_json.exists():
-            history = json.loads(learner_json.read_text()).get("history")
+        learners = self.learner_summaries()
+        history = learners.get(PO4AO, {}).get("history")
         meta = {k: self.record[k] for k in ("scenario", "loop", "frames", "eval_from", "eval_frames", "episode_frames", "warmup_episodes")}
         meta["command"] = " ".join(self.record["command"] or [])
         if "recording" in self.record:
             meta["recording"] = self.record["recording"]
-        summary = write_report(self.out, telemetry, learner_history=history, meta=meta)
+        summary = write_report(self.out, telemetry, learner_history=history, meta=meta, learner_summaries=learners)
         summary["run"] = meta
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
         return summary
@@ -331,7 +343,9 @@ def main(argv: list[str] | None = None) -> int:
 def format_summary(summary: dict[str, Any]) -> str:
     lines = []
     for label, c in summary.get("controllers", {}).items():
-        lines.append(f"{label:18s} Strehl {100 * (c.get('strehl_1450') or 0):6.2f} %   residual {c.get('residual_nm_rms') or float('nan'):6.1f} nm rms")
+        lines.append(f"{label:18s} Strehl {100 * (c.get('strehl_1450') or 0):6.2f} %   residual {c.get('residual_nm_rms') or float('nan'):6.1f} nm rms"
+                     + (f"   dropped {c['dropped_frames']} (injected {c.get('injected_drops') or 0})"
+                        if c.get("dropped_frames") else ""))
     if summary.get("oracle_nm_rms") is not None:
         lines.append(f"{'oracle':18s}                   residual {summary['oracle_nm_rms']:6.1f} nm rms")
     for key in ("strehl_ratio", "relative_peak_intensity", "gap_closed"):

@@ -24,8 +24,10 @@ import torch
 
 log = logging.getLogger(__name__)
 
-FORMAT = 1
-"""Version of the checkpoint file layout (the wrapper around the Trainer's state_dict)."""
+FORMAT = 2
+"""Version of the checkpoint file layout (the wrapper around the Trainer's state_dict). 2: the replay
+keeps each row's plant frame and flag, and actions are the DM's (format 1 held the actor's intent,
+no flags: such a replay cannot be told apart from one with held frames, so it is refused)."""
 
 
 class CheckpointError(RuntimeError):
@@ -72,6 +74,12 @@ def load(path: str | Path) -> tuple[dict[str, Any], dict[str, Any]]:
         payload = torch.load(path, map_location="cpu", weights_only=False)  # our own local file only
     except Exception as exc:  # noqa: BLE001 - torn, foreign or unreadable file
         raise CheckpointError(f"cannot read checkpoint {path}: {exc}") from exc
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT or "state" not in payload:
+    if not isinstance(payload, dict) or "state" not in payload or not isinstance(payload.get("format"), int):
         raise CheckpointError(f"{path} is not a po4ao learner checkpoint (format {FORMAT})")
+    if payload["format"] != FORMAT:
+        raise CheckpointError(
+            f"{path} is a format {payload['format']} learner checkpoint; this learner reads format {FORMAT} only"
+            + (" (format 1 replays have no frame flags, so held and dropped frames cannot be left out of training)"
+               if payload["format"] == 1 else "")
+            + ": move it away to start fresh (or run the po4ao version that wrote it)")
     return payload["state"], payload.get("meta", {})

@@ -40,7 +40,7 @@ from po4ao.common.service.counting import Counters, merged
 from po4ao.common.service.options import Invocation, OptionError, ServiceCommand
 from po4ao.common.transport.calibration_link import fetch_calibration
 from po4ao.common.transport.keys import Keys
-from po4ao.common.transport.messages import ReplayChunk
+from po4ao.common.transport.messages import REPLAY_FLAGS, ReplayChunk
 from po4ao.common.transport.policy_link import PolicyPublisher
 from po4ao.common.transport.replay_link import ReplayReceiver
 from po4ao.common.transport.status_link import StatusPublisher
@@ -85,6 +85,18 @@ class LearnerCounters(Counters):
     """Policy version the checkpoint held at start (0: started fresh) [-]."""
     checkpoints: int = 0
     """Checkpoints saved [-]."""
+    windows_valid: int = 0
+    """Training window positions (k + 2 consecutive rows, every flag policy or integrator) in the episodes added [windows]."""
+    windows_rejected: int = 0
+    """Window positions left out of training in the episodes added (the sum of the four below) [windows]."""
+    windows_rejected_held: int = 0
+    """... whose first offending row is flagged held (the DM held an earlier command) [windows]."""
+    windows_rejected_safe: int = 0
+    """... whose first offending row is flagged safe (the plant's internal integrator) [windows]."""
+    windows_rejected_missing: int = 0
+    """... whose first offending row is flagged missing (its Obs never reached the actor) [windows]."""
+    windows_rejected_gap: int = 0
+    """... whose first offending row's frame does not follow the previous row's [windows]."""
 
 
 class LearnerService:
@@ -109,6 +121,8 @@ class LearnerService:
         self.cycle_s_total = 0.0
         self.history: collections.deque[dict[str, Any]] = collections.deque(maxlen=HISTORY_CYCLES)
         """One row per training cycle (the learning curve of the run's summary)."""
+        self.episodes: collections.deque[dict[str, Any]] = collections.deque(maxlen=HISTORY_CYCLES)
+        """One row per episode added to the replay (the summary's `episodes`: where its windows went)."""
         self.newest_frame = -1
         """Plant frame just after the newest replay frame received (the `frame` of the learner's rerun logs)."""
         self._t_start = self._newest_at = self._last_checkpoint = time.monotonic()
@@ -219,14 +233,26 @@ class LearnerService:
         c = self.counters
         for chunk in chunks:
             try:
-                self.trainer.add_episode(np.asarray(chunk.obs, np.float32), np.asarray(chunk.actions, np.float32),
-                                         bool(chunk.warmup))
+                windows = self.trainer.add_episode(
+                    np.asarray(chunk.obs, np.float32), np.asarray(chunk.actions, np.float32), bool(chunk.warmup),
+                    frames=np.asarray(chunk.frames, np.int64), flags=np.asarray(chunk.flags, np.uint8),
+                    episode=int(chunk.episode))
             except (ValueError, RuntimeError) as exc:  # e.g. an episode shorter than the history
                 c.episodes_refused += 1
                 log.warning("episode %d (seq %d, %d frames) not added to the replay: %s",
                             chunk.episode, chunk.seq, chunk.obs.shape[0], exc)
                 continue
             c.replay_episodes += 1
+            flags = np.bincount(np.asarray(chunk.flags, np.int64), minlength=len(REPLAY_FLAGS))
+            self.episodes.append({"episode": int(chunk.episode), "first_frame": int(chunk.first_frame),
+                                  "last_frame": int(chunk.frames[-1]), "rows": int(chunk.obs.shape[0]),
+                                  "warmup": bool(chunk.warmup), "windows_valid": windows.valid,
+                                  "windows_rejected": windows.total_rejected,
+                                  **{f"rows_{name}": int(n) for name, n in zip(REPLAY_FLAGS, flags)}})
+            c.windows_valid += windows.valid
+            c.windows_rejected += windows.total_rejected
+            for reason, n in windows.rejected.items():
+                setattr(c, f"windows_rejected_{reason}", getattr(c, f"windows_rejected_{reason}") + n)
             self.newest_frame = max(self.newest_frame, int(chunk.first_frame) + int(chunk.obs.shape[0]))
             self._newest_at = time.monotonic()
             if chunk.warmup:
@@ -236,7 +262,8 @@ class LearnerService:
 
     def _publish(self, reannounce: bool = False) -> None:
         arch, tensors = self.trainer.policy_message()
-        self.policy.publish(int(self.trainer.version), arch, tensors, reannounce=reannounce)
+        self.policy.publish(int(self.trainer.version), arch, tensors,
+                            trained_on_episode=int(self.trainer.trained_on_episode), reannounce=reannounce)
 
     def _to_rerun(self, row: dict[str, Any]) -> None:
         if not self.rerun.enabled:
@@ -252,7 +279,10 @@ class LearnerService:
             if p is not None:
                 log.info("no checkpoint at %s yet: starting fresh", p)
             return
-        state, meta = ckpt.load(p)
+        try:
+            state, meta = ckpt.load(p)
+        except ckpt.CheckpointError as exc:  # an old or foreign file: say so, never train on top of it
+            raise OptionError(f"--checkpoint: {exc}") from None
         self.trainer.load_state_dict(state)
         self.counters.resumed_version = int(self.trainer.version)
         self.replay.resume(meta.get("replay_seq"))
@@ -299,6 +329,7 @@ class LearnerService:
         if self.counters.cycles:
             out["cycle_s_mean"] = self.cycle_s_total / self.counters.cycles
         out["history"] = list(self.history)
+        out["episodes"] = list(self.episodes)
         return out
 
 
@@ -335,7 +366,8 @@ def _serve(inv: Invocation) -> dict[str, Any] | None:
 def _describe(summary: dict[str, Any]) -> str:
     return (f"learner ({summary['device']}): {summary['replay_episodes']} episodes ({summary['received_frames']} frames), "
             f"version {summary['policy_version']} ({summary['versions_published']} published this run), "
-            f"seq gaps {summary['seq_gaps']}, rejected chunks {summary['rejected_chunks']}")
+            f"seq gaps {summary['seq_gaps']}, rejected chunks {summary['rejected_chunks']}, "
+            f"training windows {summary['windows_valid']} valid / {summary['windows_rejected']} left out")
 
 
 COMMAND = ServiceCommand("learner", DESCRIPTION, LearnerOptions, _serve, _describe)

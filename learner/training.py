@@ -23,7 +23,7 @@ import torch
 from po4ao.common.config import PO4AOConfig
 from po4ao.common.control.networks import Dynamics, Policy, make_arch, modal_filter, policy_tensors, to_grid
 
-from .replay import Replay
+from .replay import Replay, WindowCounts, state_from_rows
 
 
 class Trainer:
@@ -48,43 +48,49 @@ class Trainer:
         self.dynamics = Dynamics(self.arch, hp.ensemble).to(self.device)
         self.policy_opt = torch.optim.Adam(self.policy.parameters(), lr=hp.learning_rate)
         self.dynamics_opt = torch.optim.Adam(self.dynamics.parameters(), lr=hp.learning_rate)
-        self.replay = Replay(hp.replay_episodes)
+        self.replay = Replay(hp.replay_episodes, hp.history + 2)
         self.version = 0
+        self.trained_on_episode = -1
+        """The newest actor episode in the replay at the start of the cycle that made `version` (-1: none)."""
         self.cycles = 0
         self.scales_set = False
         self._index = self.policy.index
         self._n = self.arch["n_across"]
 
     # -- data --------------------------------------------------------------------------------------
-    def add_episode(self, obs: np.ndarray, actions: np.ndarray, warmup: bool) -> None:
-        """Add one episode (raises ValueError when it is shorter than a training window: k + 2 frames)."""
+    def add_episode(self, obs: np.ndarray, actions: np.ndarray, warmup: bool, *, frames: np.ndarray | None = None,
+                    flags: np.ndarray | None = None, episode: int = -1) -> WindowCounts:
+        """Add one episode (ReplayChunk rows: `Replay.add`); returns its valid and rejected window
+        counts. Raises ValueError when it is shorter than a training window (k + 2 frames)."""
         if len(obs) < self.hp.history + 2:
             raise ValueError(f"episode of {len(obs)} frames is shorter than a training window ({self.hp.history + 2})")
-        self.replay.add(obs, actions, warmup)
+        return self.replay.add(obs, actions, warmup, frames=frames, flags=flags, episode=episode)
 
     @property
     def warmup_done(self) -> bool:
         """All warm-up episodes are in, or (some were lost or came before this learner started) at least
-        one is and the actor has moved on to policy episodes."""
-        n = len(self.replay.warmup)
+        one is and the actor has moved on to policy episodes. Only episodes holding a valid training
+        window count (one the DM spent held or in safe mode teaches nothing)."""
+        n = sum(1 for e in self.replay.warmup if len(e.starts))
         return n >= self.hp.warmup_episodes or (n >= 1 and len(self.replay.policy) >= 1)
 
     def _set_scales(self) -> None:
-        obs = np.concatenate([o for o, _ in self.replay.warmup])
-        act = np.concatenate([a for _, a in self.replay.warmup])
+        obs, act = self.replay.warmup_rows()  # the rows of valid windows only: what training sees
         self.policy.obs_scale.fill_(float(obs.std()) or 1.0)
         self.policy.act_scale.fill_(float(act.std()) or 1.0)
 
     def _batch(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(state s_t, action a_t, target o_(t+1)), normalised, from windows of k + 2 frames."""
         k = self.hp.history
-        o, a = self.replay.sample(self.hp.batch_size, k + 2, self.rng, self.hp.warmup_share)
-        o = torch.as_tensor(o, device=self.device) / self.policy.obs_scale
-        a = torch.as_tensor(a, device=self.device) / self.policy.act_scale
-        og = to_grid(o, self._index, self._n)
-        ag = to_grid(a, self._index, self._n)
-        state = torch.cat([og[:, 1 : k + 1].flip(1), ag[:, 0:k].flip(1)], dim=1)
-        return state, a[:, k], o[:, k + 1]
+        o, a = self.replay.sample(self.hp.batch_size, self.rng, self.hp.warmup_share)
+        o_hist, a_hist = state_from_rows(o, a, k, k)  # row k of each window is frame t
+        obs_scale, act_scale = self.policy.obs_scale, self.policy.act_scale
+        og = to_grid(torch.as_tensor(o_hist, device=self.device) / obs_scale, self._index, self._n)
+        ag = to_grid(torch.as_tensor(a_hist, device=self.device) / act_scale, self._index, self._n)
+        state = torch.cat([og, ag], dim=1)
+        action = torch.as_tensor(a[:, k], device=self.device) / act_scale
+        target = torch.as_tensor(o[:, k + 1], device=self.device) / obs_scale
+        return state, action, target
 
     # -- the two losses ------------------------------------------------------------------------------
     def _dynamics_step(self) -> float:
@@ -133,8 +139,10 @@ class Trainer:
     def train_cycle(self) -> dict[str, float]:
         """One training cycle; the policy version increases once pre-training is over."""
         if not self.warmup_done:
-            raise RuntimeError(f"warm-up not done: {len(self.replay.warmup)} of {self.hp.warmup_episodes} episodes")
+            raise RuntimeError(f"warm-up not done: {len(self.replay.warmup)} of {self.hp.warmup_episodes} episodes "
+                               "(with a valid training window)")
         t0 = time.perf_counter()
+        newest = self.replay.newest_episode  # what this cycle's version is trained on
         if not self.scales_set:
             self._set_scales()
             self.scales_set = True
@@ -143,6 +151,7 @@ class Trainer:
         self.cycles += 1
         if not self.pretraining:
             self.version += 1
+            self.trained_on_episode = newest
         return {
             "dynamics_loss": float(np.mean(d_losses)) if d_losses else float("nan"),
             "policy_loss": float(np.mean(p_losses)) if p_losses else float("nan"),
@@ -164,6 +173,7 @@ class Trainer:
             "dynamics_opt": self.dynamics_opt.state_dict(),
             "replay": self.replay.state_dict(),
             "version": self.version,
+            "trained_on_episode": self.trained_on_episode,
             "cycles": self.cycles,
             "scales_set": self.scales_set,
             "rng": self.rng.bit_generator.state,
@@ -177,6 +187,7 @@ class Trainer:
         self.dynamics_opt.load_state_dict(d["dynamics_opt"])
         self.replay.load_state_dict(d["replay"])
         self.version = int(d["version"])
+        self.trained_on_episode = int(d["trained_on_episode"])
         self.cycles = int(d["cycles"])
         self.scales_set = bool(d["scales_set"])
         self.rng.bit_generator.state = d["rng"]

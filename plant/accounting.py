@@ -15,16 +15,21 @@ log = logging.getLogger("po4ao.plant")
 class PlantCounters(Counters):
     """What the plant service counts (besides `frames` and `safe_mode_frames`, which the stepper
     counts as it applies them). Every frame is taken by exactly one of:
-    an actor's command (`cmd_frames`), the last one held (`held_frames`, realtime), the internal
+    an actor's command (`cmd_frames`), the last one held (`held_frames`), the internal
     integrator (safe mode); so cmd_frames + held_frames + safe_mode_frames = frames."""
 
     cmd_frames: int = 0
     """Frames on the actor's command for that frame [frames]."""
     held_frames: int = 0
-    """Realtime: ticks the actor missed, on its last command held [frames]."""
+    """Frames on the actor's last command held: realtime ticks it missed, and frames whose command
+    fault injection discarded [frames]."""
     dropped_frames: int = 0
-    """Realtime: ticks a live actor missed, on the held command or (past cmd_timeout_s) in safe mode,
-    so held_frames <= dropped_frames <= held_frames + safe_mode_frames [frames]."""
+    """Realtime ticks a live actor missed, and frames whose command fault injection discarded (both
+    modes), on the held command or (past cmd_timeout_s, or nothing to hold) in safe mode, so
+    held_frames <= dropped_frames <= held_frames + safe_mode_frames [frames]."""
+    injected_drops: int = 0
+    """Of those, the actor's commands discarded by fault injection (`plant.inject_drop_fraction`);
+    the telemetry marks each such frame (`plant/injected_drop`) [frames]."""
     stale_cmds: int = 0
     """Valid commands for an earlier frame: late, never applied out of order [messages]."""
     rejected_cmds: Rejections = rejections("Cmd", log)

@@ -11,6 +11,10 @@ Over the bus, every frame the plant publishes `Obs` on `plant/obs` and takes the
   that, the internal integrator takes over.
 Each frame is counted as the actor's, held or safe mode (`accounting.PlantCounters`); the loops read
 time and wait only through their clock (`clock.Clock`), so tests run them on simulated time.
+Every Obs says which command the DM took at the previous step (`applied_command`, `applied_source`,
+`applied_frame`: the stepper's record of it). Fault injection (`plant.inject_drop_fraction`,
+`injection.DropInjector`) discards the actor's command of a scheduled frame as if it were late: the
+frame is held as on a missed realtime tick, in both modes.
 Every Cmd is validated: schema, version, loop, shape, dtype, finite values; then its `session` must
 name a session that holds one of the loop's actor liveliness tokens (`alive/actor/<zid>`); then the
 frame. A rejected one is counted by reason ('publisher' for a foreign session), logged, and never
@@ -37,6 +41,7 @@ from po4ao.common.telemetry import TelemetryWriter
 
 from .accounting import LoopTiming, PlantCounters
 from .clock import Clock, SystemClock
+from .injection import DropInjector
 from .options import PlantOptions
 from .stepper import SystemStepper, run_standalone
 from .sim.system import AOSystem
@@ -55,11 +60,14 @@ RERUN_PSF_EVERY = 1000
 
 @dataclass
 class HeldCommand:
-    """Realtime: the actor's last command, applied again on each tick it misses (at most cmd_timeout_s)."""
+    """The actor's last command, applied again on each tick it misses (realtime) or whose command is
+    discarded (fault injection), at most cmd_timeout_s."""
 
     command: np.ndarray | None = None
     version: int = 0
     """The policy version that made it (0: an integrator)."""
+    frame: int = -1
+    """The frame whose Obs it answered [frames]."""
     ticks: int = 0
     """Consecutive ticks it has been held [ticks]."""
 
@@ -87,6 +95,12 @@ class PlantService:
         self.counts = PlantCounters()
         self.timing = LoopTiming(stepper.stats_from)
         self.safe_mode = False
+        self._no_cmd = False
+        """Lockstep: the last frame had no command in time (the next one waits only a short grace)."""
+        p = self.cfg.plant
+        self.injector = DropInjector(p.inject_drop_fraction, p.inject_drop_burst, p.seed)
+        self.max_held = max(1, round(p.cmd_timeout_s * self.cfg.loop.loop_hz))
+        """The most consecutive frames a command is held before safe mode [frames]."""
         self.state = "starting"
         self._actor_alive = threading.Event()
         self._actor_zids: set[str] = set()
@@ -143,6 +157,10 @@ class PlantService:
         log.info("plant up: loop %r, %s mode, scenario %s, %d actuators, %d controlled modes",
                  k.loop_name, self.cfg.plant.mode, self.cfg.name, self.n_act, self.system.calibration.n_controlled)
         self.stepper.reset()
+        self.injector.reset(self.cfg.plant.seed)
+        if self.injector.enabled:
+            log.warning("fault injection: %.1f %% of the actor's commands discarded, in bursts of 1 .. %d frames",
+                        100 * self.injector.fraction, self.injector.max_burst)
         if self.cfg.plant.mode == "lockstep":
             self._wait_for_actor()
             self.state = "running"
@@ -174,10 +192,12 @@ class PlantService:
 
     def _publish_obs(self) -> int:
         """Publish the current frame's Obs (and its science image, when it has one); when [clock ns]."""
-        f = self.stepper.current
+        st = self.stepper
+        f = st.current
         self._obs_pub.put(encode(Obs(loop=self.keys.loop_name, session=self.bus.zid, seq=self._seq["obs"], t_ns=self.clock.time_ns(),
                                      frame=f.frame, obs=f.obs.astype(np.float32), residual_nm=float(f.residual_nm),
-                                     safe_mode=self.safe_mode)))
+                                     safe_mode=self.safe_mode, applied_command=st.applied_command,
+                                     applied_source=st.applied_source, applied_frame=st.applied_frame)))
         self._seq["obs"] += 1
         if f.psf is not None:
             self._publish_science(f)
@@ -230,14 +250,35 @@ class PlantService:
         self.timing.frame(frame, latency_ns, False, version > 0)
         self.counts.cmd_frames += 1
         self._set_safe_mode(False)
-        return HeldCommand(np.asarray(cmd.command, dtype=float), version)
+        return HeldCommand(np.asarray(cmd.command, dtype=float), version, frame)
 
     def _hold(self, frame: int, held: HeldCommand) -> None:
-        """Realtime: a live actor missed the tick of `frame`: its last command once more (dropped, held)."""
+        """A live actor missed the tick of `frame` (realtime), or its command was discarded (fault
+        injection): its last command once more (dropped, held)."""
         self.counts.dropped_frames += 1
         self.counts.held_frames += 1
         self.timing.frame(frame, None, True, held.version > 0)
         held.ticks += 1
+
+    def _missed(self, frame: int, held: HeldCommand, alive: bool, why: str) -> tuple[np.ndarray, bool, HeldCommand]:
+        """No command for `frame` to apply: the held one (a live actor, at most max_held frames), else
+        safe mode (dropped when a live actor missed it). (command, safe, the held command after)."""
+        if alive and held.command is not None and held.ticks < self.max_held:
+            self._hold(frame, held)
+            return held.command, False, held
+        if not alive:
+            why = "no live actor"
+        elif held.command is not None:
+            why = f"no command for {self.max_held} frames"
+        return self._safe_frame(frame, why, dropped=alive), True, HeldCommand()
+
+    def _advance(self, command: np.ndarray, safe: bool, held: HeldCommand, injected: bool) -> None:
+        """Step with the chosen command: the actor's for the current frame, the held one, or safe mode's."""
+        if safe:
+            self.stepper.advance(command, safe_mode=True, injected=injected)
+        else:
+            source = "actor" if held.ticks == 0 else "held"
+            self.stepper.advance(command, policy_version=held.version, source=source, answered=held.frame, injected=injected)
 
     def _safe_frame(self, frame: int, why: str, dropped: bool = False) -> np.ndarray:
         """Frame `frame` goes to the internal integrator (safe mode); `dropped`: a live actor missed it."""
@@ -258,12 +299,12 @@ class PlantService:
 
     def _lockstep_wait(self, period: float) -> float:
         """How long lockstep waits for the current frame's command [s]: a frame period with no live
-        actor; in safe mode with a live actor a short grace (a slow actor can still catch up and take
-        over again) instead of the full cmd_timeout_s every frame."""
+        actor; after a frame without a command (safe mode) with a live actor a short grace (a slow
+        actor can still catch up and take over again) instead of the full cmd_timeout_s every frame."""
         timeout = self.cfg.plant.cmd_timeout_s
         if not self._actor_alive.is_set():
             return period
-        return min(timeout, max(10 * period, 0.02)) if self.safe_mode else timeout
+        return min(timeout, max(10 * period, 0.02)) if self._no_cmd else timeout
 
     def _stepped(self, command: np.ndarray) -> None:
         self._to_rerun(command)
@@ -273,27 +314,32 @@ class PlantService:
     def _run_lockstep(self) -> None:
         clock, period = self.clock, 1.0 / self.cfg.loop.loop_hz
         next_step = clock.perf_counter()
+        held = HeldCommand()  # the actor's last command: what a discarded (injected) command's frame holds
         while not self._done():
             if self.cfg.plant.paced:  # at most loop_hz; a frame that took longer is not made up by a burst
                 next_step = max(next_step + period, clock.perf_counter())
                 clock.sleep_until(next_step)
             frame = self.stepper.current.frame
             t_pub = self._publish_obs()
+            drop = self.injector.drop()  # drawn every frame, whatever the actor does: the schedule is the seed's
             wait = self._lockstep_wait(period)
             cmd, t_cmd = self._take_cmd(frame, clock.perf_counter() + wait)
-            if cmd is not None:
-                taken = self._accept(frame, cmd, t_cmd - t_pub)
-                command = taken.command
-                self.stepper.advance(command, policy_version=taken.version)
+            self._no_cmd = cmd is None
+            injected = cmd is not None and drop
+            if injected:
+                self.counts.injected_drops += 1
+                command, safe, held = self._missed(frame, held, self._actor_alive.is_set(), "a command discarded, none to hold")
+            elif cmd is not None:
+                held = self._accept(frame, cmd, t_cmd - t_pub)
+                command, safe = held.command, False
             else:
                 why = "no live actor" if not self._actor_alive.is_set() else f"no command within {wait:.3f} s"
-                command = self._safe_frame(frame, why)
-                self.stepper.advance(command, safe_mode=True)
+                command, safe, held = self._safe_frame(frame, why), True, HeldCommand()
+            self._advance(command, safe, held, injected)
             self._stepped(command)
 
     def _run_realtime(self) -> None:
         clock, period = self.clock, 1.0 / self.cfg.loop.loop_hz
-        max_held = max(1, round(self.cfg.plant.cmd_timeout_s * self.cfg.loop.loop_hz))
         held = HeldCommand()  # the last command: a stalled actor keeps its token alive, so held at most max_held ticks
         ahead = self.stepper.system.delay >= 2
         if ahead:
@@ -305,23 +351,22 @@ class PlantService:
             t_pub = self._publish_obs()
             if ahead:  # the next frame does not depend on this command: simulate it meanwhile
                 self.stepper.prefetch()
+            drop = self.injector.drop()  # drawn every tick, whatever the actor does: the schedule is the seed's
             deadline = next_tick + period
             cmd, t_cmd = self._take_cmd(frame, deadline)
             if cmd is not None and t_cmd > deadline * 1e9:
                 cmd = None  # it came after the tick (the plant only looked later): missed all the same
-            alive = self._actor_alive.is_set()
+            injected = cmd is not None and drop
+            if injected:
+                self.counts.injected_drops += 1
+                cmd = None  # discarded as if it had missed the tick
             if cmd is not None:
                 held = self._accept(frame, cmd, t_cmd - t_pub)
                 command, safe = held.command, False
-            elif alive and held.command is not None and held.ticks < max_held:
-                self._hold(frame, held)
-                command, safe = held.command, False
             else:
-                why = "no live actor" if not alive else "no command yet" if held.command is None else f"no command for {max_held} ticks"
-                command, safe = self._safe_frame(frame, why, dropped=alive), True
-                held = HeldCommand()
+                command, safe, held = self._missed(frame, held, self._actor_alive.is_set(), "no command yet")
             clock.sleep_until(deadline)  # apply at the tick, not before: the frame rate is the clock's
-            self.stepper.advance(command, safe_mode=safe, policy_version=held.version)
+            self._advance(command, safe, held, injected)
             now = clock.perf_counter()
             next_tick = deadline if now - deadline < period else now  # a period behind: no burst to catch up
             self._stepped(command)

@@ -19,6 +19,7 @@ import numpy as np
 from po4ao.common import config as config_mod
 from po4ao.common.control.integrator import Integrator
 from po4ao.common.telemetry import TelemetryWriter
+from po4ao.common.transport.messages import APPLIED_SOURCES
 
 from .sim.system import AOSystem, Frame
 
@@ -63,6 +64,13 @@ class SystemStepper:
         """Frames recorded on the internal integrator's command [frames]."""
         self.current: Frame | None = None
         """The frame awaiting its command."""
+        self.applied_command = np.zeros(system.geometry.n_valid, np.float32)
+        """The command the last `advance` gave the DM, clamped to its stroke (zeros after `reset`):
+        the next Obs's `applied_command` [DM command units]."""
+        self.applied_source = "none"
+        """What that command was (messages.APPLIED_SOURCES; 'none' after `reset`)."""
+        self.applied_frame = -1
+        """The frame whose Obs it answered (-1: none, the internal integrator's) [frames]."""
         self._prefetched: Frame | None = None
         """The next frame, measured ahead by `prefetch` (loop delay >= 2 frames)."""
         self._prefetched_products: tuple | None = None
@@ -89,6 +97,17 @@ class SystemStepper:
             "safe_mode": tw.stream("plant", "safe_mode", (), np.uint8, "bool", "Command from the plant's internal integrator (no actor command)"),
             "policy_version": tw.stream("plant", "policy_version", (), np.int32, "version",
                                         "Policy that made the command (0: an integrator, the actor's or the plant's)"),
+            "command_source": tw.stream("plant", "command_source", (), np.uint8, "code",
+                                        "What the command was, the next frame's Obs.applied_source, as its index in "
+                                        + ", ".join(f"{i} {n}" for i, n in enumerate(APPLIED_SOURCES))
+                                        + ": the actor's command for this frame, an earlier one held (a missed tick or a "
+                                        "dropped command), the plant's internal integrator (safe mode, or a standalone run)"),
+            "command_frame": tw.stream("plant", "command_frame", (), np.int64, "frame",
+                                       "The frame whose Obs the command answered (this frame for 'actor', earlier for "
+                                       "'held', -1 for 'safe'): the next frame's Obs.applied_frame"),
+            "injected_drop": tw.stream("plant", "injected_drop", (), np.uint8, "bool",
+                                       "The actor's command for this frame was discarded by fault injection "
+                                       "(plant.inject_drop_fraction): the frame is held, or safe when there was nothing to hold"),
             "residual_modes_nm": tw.stream("plant", "residual_modes_nm", (n_modes,), np.float32, "nm", "True residual on the KL modes"),
             "psf": tw.stream("plant", "psf", (crop, crop), np.float32, "fraction of flux", "Science PSF cut-outs (decimated)"),
             "psf_frame": tw.stream("plant", "psf_frame", (), np.int64, "frame", "Frame of each PSF cut-out"),
@@ -102,6 +121,8 @@ class SystemStepper:
         """Frame 0 of a fresh run (config's seed by default)."""
         self.current = self.system.reset(self.system.cfg.plant.seed if seed is None else seed)
         self.integrator.reset()
+        self.applied_command[:] = 0.0
+        self.applied_source, self.applied_frame = "none", -1
         self._t0 = time.perf_counter()
         return self.current
 
@@ -124,15 +145,29 @@ class SystemStepper:
         self._prefetched = self.system.step_ahead()
         return True
 
-    def advance(self, command: np.ndarray, safe_mode: bool = False, policy_version: int = 0) -> Frame:
+    def advance(self, command: np.ndarray, safe_mode: bool = False, policy_version: int = 0, source: str | None = None,
+                answered: int | None = None, injected: bool = False) -> Frame:
         """Record the current frame with the command v_t that answers it (made by `policy_version`,
-        0 for an integrator), then step to the next frame (or take the prefetched one)."""
+        0 for an integrator), then step to the next frame (or take the prefetched one).
+
+        `source` (APPLIED_SOURCES; default 'safe' in safe mode, else 'actor') and `answered` (the
+        frame whose Obs the command answered; default the current frame for 'actor', -1 for 'safe';
+        required for 'held') become `applied_*`; `injected`: the actor's command for this frame was
+        discarded by fault injection (telemetry only)."""
         f = self.current
         assert f is not None
+        if source is None:
+            source = "safe" if safe_mode else "actor"
+        if answered is None:
+            if source == "held":
+                raise ValueError("a held command needs the frame it answered")
+            answered = f.frame if source == "actor" else -1
         # Safe mode continues from the last applied command, whoever computed it.
         if not safe_mode:
             self.integrator.reset(command)
-        self._record(f, command, safe_mode, policy_version)
+        np.clip(command, -1.0, 1.0, out=self.applied_command)  # what the DM takes (it clamps alike), no allocation
+        self.applied_source, self.applied_frame = source, answered
+        self._record(f, command, safe_mode, policy_version, injected)
         if self._prefetched is not None:
             self.system.queue(command)
             self.current, self._prefetched = self._prefetched, None
@@ -149,7 +184,7 @@ class SystemStepper:
         s = self.system
         return s.modal_coefficients(s.last_residual), (s.science.cut(f.psf) if f.psf is not None else None)
 
-    def _record(self, f: Frame, command: np.ndarray, safe_mode: bool, policy_version: int) -> None:
+    def _record(self, f: Frame, command: np.ndarray, safe_mode: bool, policy_version: int, injected: bool) -> None:
         row = {"residual_nm": f.residual_nm, "open_loop_nm": f.open_loop_nm, "oracle_nm": f.oracle_nm,
                "strehl": f.strehl, "n_saturated": f.n_saturated, "safe_mode": safe_mode,
                "policy_version": 0 if safe_mode else policy_version}
@@ -170,6 +205,9 @@ class SystemStepper:
             tm = self._tm
             for k, v in {**row, "frame": f.frame, "obs": f.obs, "command": command}.items():
                 tm[k].append(v)
+            tm["command_source"].append(APPLIED_SOURCES.index(self.applied_source))
+            tm["command_frame"].append(self.applied_frame)
+            tm["injected_drop"].append(injected)
             products, self._prefetched_products = self._prefetched_products or self._frame_products(f), None
             modes, psf = products
             tm["residual_modes_nm"].append(modes)
@@ -254,7 +292,7 @@ def run_standalone(
             if stop is not None and stop.is_set():
                 log.warning("interrupted after %d frames", i)
                 break
-            stepper.advance(stepper.internal_command())
+            stepper.advance(stepper.internal_command(), source="safe")
             if i % 256 == 255:
                 bar.update(256)
                 bar.set_postfix(residual_nm=f"{stepper.current.residual_nm:.0f}", refresh=False)

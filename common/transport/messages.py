@@ -59,6 +59,13 @@ def _shape(where: str, arr: np.ndarray, want: tuple, label: str | None = None) -
         raise MessageError(f"{where}: expected shape {shown}, got {arr.shape}", reason="shape")
 
 
+APPLIED_SOURCES = ("actor", "held", "safe", "none")
+"""Values of Obs.applied_source."""
+REPLAY_FLAGS = ("policy", "integrator", "held", "safe", "missing")
+"""ReplayChunk.flags: the name of each code (the code is the index)."""
+FLAG_POLICY, FLAG_INTEGRATOR, FLAG_HELD, FLAG_SAFE, FLAG_MISSING = range(len(REPLAY_FLAGS))
+
+
 # ---------------------------------------------------------------------------------------------
 # Messages: every field with its wire rule; `check` relates fields (values already typed, the
 # same on both sides; `n_act` only when decoding).
@@ -102,11 +109,26 @@ class Obs(Message):
     """True residual wavefront rms over the pupil, for monitoring only (never for control) [nm]."""
     safe_mode: bool = wire(Bool())
     """True when the plant's internal integrator drives the DM (no actor command in time)."""
+    applied_command: np.ndarray = wire(Array("<f4", "n_act"))
+    """The command the DM took at the previous step, after the clamp: the v_(t-1) of v_t = leak v_(t-1) + a_t,
+    the DM's and not the actor's intent (zeros at a plant session's first frame) [DM command units]."""
+    applied_source: str = wire(Str())
+    """What that command was (one of APPLIED_SOURCES): 'actor' (the Cmd answering frame t-1, as sent), 'held' (an
+    earlier actor command held: a missed tick or a dropped command), 'safe' (the plant's internal integrator),
+    'none' (a plant session's first frame: no previous step)."""
+    applied_frame: int = wire(Int(lo=-1))
+    """The Obs frame the applied command answered (t-1 for 'actor', earlier for 'held'; -1 for 'safe' and 'none') [frames]."""
 
     @classmethod
     def check(cls, v: dict, n_act: int | None) -> None:
         if n_act is not None and v["obs"].shape != (n_act,):
             _shape("Obs.obs", v["obs"], (n_act,))
+        _shape("Obs.applied_command", v["applied_command"], v["obs"].shape, f"{v['obs'].shape} (as obs)")
+        if v["applied_source"] not in APPLIED_SOURCES:
+            raise MessageError(f"Obs.applied_source: {v['applied_source']!r} is not one of {', '.join(APPLIED_SOURCES)}",
+                               reason="field")
+        if v["applied_frame"] >= v["frame"]:
+            raise MessageError(f"Obs.applied_frame: {v['applied_frame']} is not before frame {v['frame']}", reason="field")
 
 
 @dataclass(kw_only=True, eq=False)
@@ -137,9 +159,17 @@ class ReplayChunk(Message):
     first_frame: int = wire(Int())
     """Plant frame of row 0 [frames]."""
     obs: np.ndarray = wire(Array("<f4", "T", "n_act"))
-    """Observations o_t, float32 (T, n_act), 1 <= T <= MAX_REPLAY_FRAMES [DM command units]."""
+    """Observations o_t, float32 (T, n_act), 1 <= T <= MAX_REPLAY_FRAMES; zeros in a 'missing' row [DM command units]."""
     actions: np.ndarray = wire(Array("<f4", "T", "n_act"))
-    """Actions a_t (v_t = leak v_(t-1) + a_t), float32 (T, n_act) [DM command units]."""
+    """The DM's actions a_t = v_t - leak v_(t-1), v the commands the DM took (Obs.applied_command of the next
+    frame), float32 (T, n_act) [DM command units]."""
+    frames: np.ndarray = wire(Array("<i8", "T"))
+    """Plant frame of each row, increasing; row 0 is first_frame [frames]."""
+    flags: np.ndarray = wire(Array("|u1", "T"))
+    """How each row's action came to be (REPLAY_FLAGS): 0 policy (answered by the policy, applied as sent),
+    1 integrator (answered by the actor's integrator: warm-up, guard, history refill; applied as sent),
+    2 held (the DM held an earlier command: a missed tick, a skipped or dropped command), 3 safe (the plant's
+    internal integrator), 4 missing (the frame's Obs never reached the actor: its obs row is zeros)."""
     warmup: bool = wire(Bool())
     """True for a warm-up episode (integrator plus exploration noise)."""
     policy_version: int = wire(Int())
@@ -153,6 +183,15 @@ class ReplayChunk(Message):
         want = (obs.shape[0], n_act)
         _shape("ReplayChunk.obs", obs, want, f"(T, {n_act if n_act is not None else 'n_act'})")
         _shape("ReplayChunk.actions", act, obs.shape, f"{obs.shape} (as obs)")
+        frames, flags = v["frames"], v["flags"]
+        _shape("ReplayChunk.frames", frames, obs.shape[:1], f"({obs.shape[0]},) (one per row)")
+        _shape("ReplayChunk.flags", flags, obs.shape[:1], f"({obs.shape[0]},) (one per row)")
+        if int(frames[0]) != v["first_frame"]:
+            raise MessageError(f"ReplayChunk.frames: row 0 is frame {int(frames[0])}, first_frame {v['first_frame']}", reason="field")
+        if frames.size > 1 and not np.all(np.diff(frames) > 0):
+            raise MessageError("ReplayChunk.frames: not increasing", reason="field")
+        if flags.size and int(flags.max()) >= len(REPLAY_FLAGS):
+            raise MessageError(f"ReplayChunk.flags: {int(flags.max())} is not a flag (0 .. {len(REPLAY_FLAGS) - 1})", reason="field")
 
 
 @dataclass(kw_only=True, eq=False)
@@ -165,6 +204,9 @@ class PolicyWeights(Message):
     """Architecture config: str keys; values str, int, float, bool, None, or lists/maps of them."""
     tensors: dict = wire(Tensors())
     """Named parameters: non-empty str name -> finite float32 array (state_dict layout)."""
+    trained_on_episode: int = wire(Int(lo=-1), default=-1)
+    """The newest actor episode (ReplayChunk.episode) in the replay this policy was trained on (-1: none):
+    a version the divergence guard took out is replaced only by one trained on the episode that tripped it [-]."""
 
 
 @dataclass(kw_only=True, eq=False)

@@ -11,7 +11,8 @@ version and every other learner's latest, and numbers after the newest (a learne
 publishing a version but before checkpointing it, or started without its checkpoint, would
 otherwise publish numbers the actor refuses as not newer).
 
-Sending end: `PolicyPublisher` (the learner). Receiving end: `PolicyClient` (the actor).
+Sending end: `PolicyPublisher` (the learner). Receiving end: `PolicyClient` (the actor: decodes on
+the bus thread, builds the newest on its own thread, hands it over between frames).
 """
 
 from __future__ import annotations
@@ -95,11 +96,14 @@ class PolicyPublisher:
             self._log.info("no policy version from the %s seen alive in %.1f s", " and ".join(waiting), timeout_s)
         return newest
 
-    def publish(self, version: int, arch: dict, tensors: dict[str, Any], *, reannounce: bool = False) -> None:
-        """Publish `version` (`reannounce`: a resumed version announced again, not counted)."""
+    def publish(self, version: int, arch: dict, tensors: dict[str, Any], *, trained_on_episode: int = -1,
+                reannounce: bool = False) -> None:
+        """Publish `version` (`reannounce`: a resumed version announced again, not counted);
+        `trained_on_episode`: the newest actor episode in the replay it was trained on (-1: none)."""
         tensors = {name: np.ascontiguousarray(np.asarray(t), dtype=np.float32) for name, t in tensors.items()}
         payload = encode(PolicyWeights(loop=self.keys.loop_name, session=self.bus.zid, seq=self._seq,
-                                       policy_version=int(version), arch=arch, tensors=tensors))
+                                       policy_version=int(version), arch=arch, tensors=tensors,
+                                       trained_on_episode=int(trained_on_episode)))
         self._pub.put(payload)
         self._seq += 1
         with self._latest_lock:
@@ -134,34 +138,45 @@ class ClientCounters(Counters):
     """Decoded and verified (live or from the query) [messages]."""
     weights_from_query: int = 0
     """Of those, replies of `learner/policy/latest` at start [messages]."""
+    weights_built: int = 0
+    """Built by the builder thread (torch modules, packed buffers) [messages]."""
     weights_offered: int = 0
     """Taken by the runner for its next episode boundary [messages]."""
     weights_refused: int = 0
-    """Offered and refused: not newer than the newest taken, or of another architecture [messages]."""
+    """Not newer than the newest built or taken, of another architecture, or refused by the runner [messages]."""
     weights_superseded: int = 0
-    """Never offered: a newer one was taken first, or more than PENDING_WEIGHTS waited [messages]."""
+    """Never built or never offered: a newer one came first, or more than PENDING_WEIGHTS waited [messages]."""
     rejected_weights: Rejections = rejections("PolicyWeights", log, first=20, every=100)
 
 
-Offer = Callable[[dict, dict, int], bool]
-"""The runner's `offer_weights(arch, tensors, version) -> taken`."""
+Build = Callable[[dict, dict], Any]
+"""The runner's `build_policy(arch, tensors) -> built policy, or None (another architecture)`."""
+Offer = Callable[[Any, int, int], bool]
+"""The runner's `offer_policy(built, version, trained_on_episode) -> taken`."""
 
 
 class PolicyClient:
-    """The actor's end: weights are decoded and verified on the bus's callback thread (off the
-    per-frame path); `deliver(offer)`, called by the frame loop between frames, offers the newest
-    waiting first and stops at the first one taken (an older one would be refused as not newer; a
-    newer one of another architecture must not hide a good one). `held` is the newest version
-    taken, which `actor/policy/held/<zid>` answers."""
+    """The actor's end. Weights are decoded and verified on the bus's callback thread and built
+    (`build`: the runner's torch modules and packed buffers) on the client's own builder thread,
+    both off the per-frame path; only the newest waiting version is built (older ones are
+    superseded; a newer one of another architecture does not hide a good one: the next newest is
+    built then). `deliver(offer)`, called by the frame loop between frames, hands the newest built
+    policy to the runner, which only keeps a reference until its episode boundary. `held` is the
+    newest version taken, which `actor/policy/held/<zid>` answers."""
 
-    def __init__(self, bus: Any, keys: Keys, *, logger: logging.Logger | None = None):
+    def __init__(self, bus: Any, keys: Keys, *, build: Build | None = None, logger: logging.Logger | None = None):
         self.bus, self.keys = bus, keys
+        self._build = build or (lambda arch, tensors: (arch, tensors))
         self._log = logger or log
         self.counters = ClientCounters(rejected_weights=Rejections("PolicyWeights", self._log, first=20, every=100))
         self.held = 0
         """The newest policy version taken (0: none) [-]."""
         self._pending: collections.deque[PolicyWeights] = collections.deque(maxlen=PENDING_WEIGHTS)
-        self._lock = threading.Lock()
+        self._ready: tuple[PolicyWeights, Any] | None = None
+        self._building = False
+        self._cond = threading.Condition()
+        self._closed = False
+        self._builder: threading.Thread | None = None
         self._held_seq = 0
 
     def answer_held(self) -> "PolicyClient":
@@ -170,37 +185,100 @@ class PolicyClient:
         return self
 
     def start(self, query_timeout_s: float = LATEST_QUERY_S) -> int:
-        """Answer the held queryable, subscribe, ask the learners' latest once; returns how many
-        weights that query brought (0: no learner, or none published: a late learner is not an error)."""
+        """Answer the held queryable, start the builder, subscribe, ask the learners' latest once;
+        returns how many weights that query brought (0: no learner, or none published: a late
+        learner is not an error). `settle()` then waits for them to be built."""
         k = self.keys
         self.answer_held()
+        self._builder = threading.Thread(target=self._build_loop, name="policy-builder", daemon=True)
+        self._builder.start()
         self.bus.subscribe_callback(k.policy, lambda sample: self._take(sample.payload, "learner/policy"))
         n = sum(self._take(p, "learner/policy/latest") for p in self.bus.get(k.policy_latest, timeout_s=query_timeout_s))
         self.counters.weights_from_query += n
         return n
 
+    def settle(self, timeout_s: float = 30.0) -> bool:
+        """Wait up to `timeout_s` [s] until nothing waits to be built; True if so."""
+        with self._cond:
+            return self._cond.wait_for(lambda: not self._pending and not self._building, timeout_s)
+
+    def close(self) -> None:
+        """Stop the builder thread (what it was building is dropped)."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        if self._builder is not None:
+            self._builder.join(5.0)
+
     @property
     def waiting(self) -> bool:
-        """Weights wait for `deliver` (a cheap check for every frame)."""
-        return bool(self._pending)
+        """A built policy waits for `deliver` (a cheap check for every frame)."""
+        return self._ready is not None
 
     def deliver(self, offer: Offer) -> None:
-        """Offer the waiting weights to the runner, newest version first, until one is taken."""
-        with self._lock:
-            waiting = sorted(self._pending, key=lambda w: w.policy_version, reverse=True)
-            self._pending.clear()
+        """Offer the newest built policy to the runner (microseconds)."""
+        with self._cond:
+            ready, self._ready = self._ready, None
+        if ready is None:
+            return
+        w, built = ready
         c = self.counters
-        for i, w in enumerate(waiting):
-            if offer(w.arch, w.tensors, w.policy_version):
-                self.held = max(self.held, w.policy_version)
-                c.weights_offered += 1
-                c.weights_superseded += len(waiting) - i - 1
-                self._log.log(logging.INFO if c.weights_offered <= 3 or c.weights_offered % 50 == 0 else logging.DEBUG,
-                              "policy version %d received; it takes over at the next episode boundary", w.policy_version)
-                return
+        if offer(built, w.policy_version, w.trained_on_episode):
+            self.held = max(self.held, w.policy_version)
+            c.weights_offered += 1
+            self._log.log(logging.INFO if c.weights_offered <= 3 or c.weights_offered % 50 == 0 else logging.DEBUG,
+                          "policy version %d (trained on episodes up to %d) received; it takes over at the next "
+                          "episode boundary", w.policy_version, w.trained_on_episode)
+        else:
             c.weights_refused += 1
-            self._log.warning("policy version %d refused (not newer than %d, or another architecture: %s)",
-                              w.policy_version, self.held, w.arch)
+            self._log.warning("policy version %d refused by the runner (not newer than %d)", w.policy_version, self.held)
+
+    def _build_loop(self) -> None:
+        c = self.counters
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._pending or self._closed)
+                if self._closed:
+                    return
+                waiting = sorted(self._pending, key=lambda w: w.policy_version, reverse=True)
+                self._pending.clear()
+                held, ready = self.held, self._ready[0].policy_version if self._ready else 0
+                self._building = True
+            try:
+                for i, w in enumerate(waiting):
+                    if w.policy_version <= max(held, ready):  # this one and all older: not newer than what is in hand
+                        self._not_newer(waiting[i:], held)
+                        break
+                    try:
+                        built = self._build(w.arch, w.tensors)
+                    except Exception as exc:  # noqa: BLE001 - a bad message must not end the builder
+                        self._log.warning("policy version %d could not be built: %s", w.policy_version, exc)
+                        built = None
+                    if built is None:
+                        c.weights_refused += 1
+                        self._log.warning("policy version %d refused (another architecture: %s)", w.policy_version, w.arch)
+                        continue
+                    self._not_newer(waiting[i + 1:], held)
+                    with self._cond:
+                        if self._ready is not None:
+                            c.weights_superseded += 1  # built, never offered: this newer one replaces it
+                        self._ready = (w, built)
+                        c.weights_built += 1
+                    break
+            finally:
+                with self._cond:
+                    self._building = False
+                    self._cond.notify_all()
+
+    def _not_newer(self, older: list[PolicyWeights], held: int) -> None:
+        """Count weights never built: refused when not newer than the version taken, superseded
+        otherwise (a newer one is built or waiting); the same counts whatever the order they came in."""
+        for w in older:
+            if w.policy_version <= held:
+                self.counters.weights_refused += 1
+                self._log.warning("policy version %d refused (not newer than %d)", w.policy_version, held)
+            else:
+                self.counters.weights_superseded += 1
 
     def _take(self, payload: bytes, source: str) -> bool:
         try:
@@ -208,11 +286,12 @@ class PolicyClient:
         except MessageError as exc:
             self.counters.rejected_weights.add(exc.reason, f"from {source}: {exc}")
             return False
-        with self._lock:
+        with self._cond:
             self.counters.weights_received += 1
             if len(self._pending) == self._pending.maxlen:
                 self.counters.weights_superseded += 1  # the oldest waiting one is dropped: newer ones came since
             self._pending.append(w)
+            self._cond.notify_all()
         return True
 
     def _answer_held(self, _query: bytes | None) -> bytes:

@@ -30,7 +30,7 @@ REASONS = ("msgpack", "schema", "version", "loop", "field", "type", "shape", "dt
 
 _MAX_INT = 2**63 - 1
 _F4 = np.dtype("<f4")
-_DTYPE_NAMES = {"<f4": "float32", "|b1": "bool"}
+_DTYPE_NAMES = {"<f4": "float32", "|b1": "bool", "<i8": "int64", "|u1": "uint8"}
 """Wire dtypes (numpy's `dtype.str`) and their names in docs/protocol.md."""
 
 

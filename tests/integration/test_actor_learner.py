@@ -124,7 +124,10 @@ def test_plant_actor_learner_learn_over_the_bus(services, client_bus, loop_name,
     # replay: every chunk the actor shipped arrived, in sequence
     assert ln["seq_gaps"] == 0 and ln["seq_restarts"] == 0 and ln["rejected_chunks"] == 0, ln
     assert ln["replay_chunks"] == a["replay_chunks"] == a["episodes"] >= 4, (ln, a)
-    assert ln["received_frames"] == a["replay_frames"] == 200 * a["replay_chunks"]
+    # 200 rows an episode; the last, open when the plant stopped, shipped with the rows it had
+    assert ln["received_frames"] == a["replay_frames"]
+    assert 200 * (a["replay_chunks"] - 1) < a["replay_frames"] <= 200 * a["replay_chunks"]
+    assert a["rows_policy"] + a["rows_integrator"] == a["frames"] - 1 and a["rows_held"] == a["rows_safe"] == 0
     assert np.isfinite(ln["dynamics_loss"]) and np.isfinite(ln["policy_loss"])
 
 
@@ -132,7 +135,8 @@ def _chunk(loop: str, seq: int, episode: int, n_act: int, frames: int, warmup: b
     obs = (0.01 * rng.standard_normal((frames, n_act))).astype(np.float32)
     act = (0.005 * rng.standard_normal((frames, n_act))).astype(np.float32)
     return m.encode(m.ReplayChunk(loop=loop, seq=seq, episode=episode, first_frame=episode * frames, obs=obs,
-                                  actions=act, warmup=warmup, policy_version=0))
+                                  actions=act, frames=episode * frames + np.arange(frames), flags=np.zeros(frames, np.uint8),
+                                  warmup=warmup, policy_version=0))
 
 
 def test_learner_detects_gaps_rejects_bad_chunks_and_resumes_from_its_checkpoint(services, client_bus, loop_name, plant_endpoint, tmp_path):

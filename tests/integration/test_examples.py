@@ -39,7 +39,7 @@ def _wait_output(child, text: str, count: int, timeout_s: float) -> None:
     while child.output().count(text) < count:
         assert child.poll() is None, child.output()[-3000:]
         assert time.monotonic() < deadline, f"{child.name}: fewer than {count} {text!r} within {timeout_s} s:\n{child.output()[-3000:]}"
-        time.sleep(0.05)
+        time.sleep(0.05)  # the poll period of this deadline-bounded wait
 
 
 @pytest.mark.parametrize("name", ["minimal_actor.py", "minimal_observer.py"])

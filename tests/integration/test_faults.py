@@ -4,6 +4,7 @@ publisher on the command key, the actor and the learner killed and restarted."""
 from __future__ import annotations
 
 import json
+import re
 import signal
 import time
 
@@ -87,7 +88,8 @@ def test_ten_thousand_fuzzed_messages_reach_neither_the_dm_nor_the_replay(servic
     mask = DMGeometry(9, N_ACT).mask
     cmd = encode(Cmd(loop=loop_name, seq=0, frame=10, command=np.full(N_ACT, MARKER, np.float32), policy_version=0, controller="x"))
     chunk = encode(ReplayChunk(loop=loop_name, seq=10**6, episode=0, first_frame=0, obs=np.full((200, N_ACT), MARKER, np.float32),
-                               actions=np.full((200, N_ACT), MARKER, np.float32), warmup=True, policy_version=0))
+                               actions=np.full((200, N_ACT), MARKER, np.float32), frames=np.arange(200),
+                               flags=np.zeros(200, np.uint8), warmup=True, policy_version=0))
     arch = make_arch(mask, 16, 32, 3.0)
     policy = Policy(arch, np.eye(N_ACT))
     tensors = policy_tensors(policy)
@@ -115,7 +117,8 @@ def test_ten_thousand_fuzzed_messages_reach_neither_the_dm_nor_the_replay(servic
     before = _wait_status(bus, k, "actor", lambda st: True, 10)
     # valid but stale, and from this test's session, which holds no plant token: refused as 'publisher'
     obs = encode(Obs(loop=loop_name, seq=0, t_ns=0, frame=frames - 50, obs=np.full(N_ACT, MARKER, np.float32),
-                     residual_nm=1.0, safe_mode=False))
+                     residual_nm=1.0, safe_mode=False, applied_command=np.full(N_ACT, MARKER, np.float32),
+                     applied_source="actor", applied_frame=frames - 51))
     _fuzz(bus.publisher(k.obs, kind="reliable"), [obs, *_mutations(obs, "obs", rng)], PER_KEY, rng, 0.002)
     skipped_before = int(before.counters.get("skipped_obs", 0)) if before else 0
 
@@ -147,16 +150,32 @@ def test_ten_thousand_fuzzed_messages_reach_neither_the_dm_nor_the_replay(servic
     assert applied.shape == (frames, N_ACT) and not np.any(np.isclose(applied, MARKER, atol=1e-6))
 
 
-def test_actor_killed_plant_keeps_the_loop_closed_and_a_new_actor_takes_over(services, client_bus, loop_name, plant_endpoint, tmp_path):
+def _rms_steps(command: np.ndarray) -> np.ndarray:
+    """rms over the actuators of each frame-to-frame change of the DM command: row t is v_t - v_(t-1)
+    (row 0: nan) [DM command units]."""
+    out = np.full(len(command), np.nan)
+    out[1:] = np.sqrt(np.mean(np.diff(command.astype(float), axis=0) ** 2, axis=1))
+    return out
+
+
+def test_actor_killed_in_the_policy_phase_a_restarted_one_resumes_the_policy_without_a_jump(
+        services, client_bus, loop_name, plant_endpoint, tmp_path):
+    """kill -9 of the actor while its policy is in the loop: the plant keeps the loop closed in safe
+    mode; a new actor fetches the learner's latest weights and answers with the policy within 2
+    episodes, with no second warm-up (the learner's warm-up buffer does not grow), and its first
+    commands continue from the DM's command (no larger change than a normal frame's)."""
+    ep = 200
     common = [*TINY, "--loop", loop_name]
     plant = services("plant", ["po4ao-plant", *common, "--listen", plant_endpoint, "--set", "plant.paced=true",
                                "--telemetry", str(tmp_path / "t.h5"), "--summary-json", str(tmp_path / "plant.json")])
-    learner = services("learner", ["po4ao-learner", *common, "--connect", plant_endpoint, "--device", "cpu"])
+    learner = services("learner", ["po4ao-learner", *common, "--connect", plant_endpoint, "--device", "cpu",
+                                   "--summary-json", str(tmp_path / "learner.json")])
     actor1 = services("actor1", ["po4ao-actor", *common, "--connect", plant_endpoint, "--wait-learner", "60"])
     bus = client_bus("client")
     k = Keys(loop_name)
-    # wait for the learner's first policy, then kill the actor
-    assert _wait_status(bus, k, "learner", lambda st: st.counters.get("policy_version", 0) >= 1, 180) is not None
+    # the policy in the loop (the actor's runner runs a version), then kill the actor
+    assert _wait_status(bus, k, "actor", lambda st: st.counters.get("policy_version", 0) >= 1
+                        and st.counters.get("policy_phase", 0) == 1, 180) is not None
     actor1.proc.send_signal(signal.SIGKILL)
     actor1.wait(10)
     st = _wait_status(bus, k, "plant", lambda st: st.state == "safe_mode", 30)
@@ -165,25 +184,52 @@ def test_actor_killed_plant_keeps_the_loop_closed_and_a_new_actor_takes_over(ser
     # the loop stays closed on the plant's integrator
     st2 = _wait_status(bus, k, "plant", lambda s: s.counters["frames"] > frames_in_safe + 200, 30)
     assert st2 is not None and st2.state == "safe_mode" and st2.counters["residual_nm"] < 200
+    before = _wait_status(bus, k, "learner", lambda s: True, 10).counters
     actor2 = services("actor2", ["po4ao-actor", *common, "--connect", plant_endpoint, "--summary-json", str(tmp_path / "actor2.json")])
     st3 = _wait_status(bus, k, "plant", lambda s: s.state == "running" and s.counters["cmd_frames"] > 0, 120)
     assert st3 is not None, plant.output()[-3000:]
-    # the new actor runs the loop a while
-    assert _wait_status(bus, k, "plant", lambda s: s.counters["cmd_frames"] > st3.counters["cmd_frames"] + 500, 60) is not None
+    # the new actor runs the loop a while: its episodes reach the learner
+    after = _wait_status(bus, k, "learner", lambda s: s.counters.get("policy_episodes", 0) >= before["policy_episodes"] + 3, 120)
+    assert after is not None, learner.output()[-3000:]
     assert actor2.stop() == 0
     a2 = json.loads((tmp_path / "actor2.json").read_text())
     assert a2["weights_from_query"] >= 1 and a2["frames"] > 0  # it fetched the learner's latest weights
-    learner.stop()
+    assert a2["resumed_version"] >= 1  # ... and went straight to the policy phase with it
+    assert learner.stop(timeout=60) == 0
+    lr = json.loads((tmp_path / "learner.json").read_text())
+    # no second warm-up: the warm-up buffer is what the first actor gave it
+    assert after.counters["warmup_episodes"] == before["warmup_episodes"] == lr["warmup_episodes"] == 2
+    assert lr["policy_episodes"] >= before["policy_episodes"] + 3
     assert plant.stop() == 0  # SIGTERM: a clean stop, the telemetry complete and readable
     p = json.loads((tmp_path / "plant.json").read_text())
     assert p["safe_mode_frames"] > 0 and p["cmd_frames"] > 0
     with h5py.File(tmp_path / "t.h5") as f:
-        safe = f["plant/safe_mode"][()]
+        safe = f["plant/safe_mode"][()].astype(bool)
         assert len(safe) == p["frames"] == len(f["plant/command"])
+        command = f["plant/command"][()]
+        version = f["plant/policy_version"][()]
     assert safe.sum() == p["safe_mode_frames"]
     first_safe = int(np.argmax(safe))
     assert first_safe > 0 and not safe[:first_safe].any()  # the first actor until it was killed
     assert not safe[first_safe:].all()  # then the new actor took over again (until it was stopped)
+    resumed = first_safe + int(np.argmax(~safe[first_safe:]))  # the new actor's first command
+    assert safe[first_safe:resumed].all() and version[:first_safe].max() >= 1
+    # the policy answers within 2 episodes of the new actor's first command
+    policy_frames = np.flatnonzero(version[resumed:] >= 1)
+    assert policy_frames.size and policy_frames[0] < 2 * ep, policy_frames[:3]
+    # no jump: the first commands change the DM's command no more than a normal frame does (the
+    # 99th percentile of the frame-to-frame changes with a policy in the loop, the restart's first
+    # 50 frames aside; warm-up's exploration noise would make it loose)
+    steps = _rms_steps(command)
+    policy_in_loop = (version >= 1) & ~np.isnan(steps)
+    policy_in_loop[resumed : resumed + 50] = False
+    normal = float(np.percentile(steps[policy_in_loop], 99))
+    first = steps[resumed : resumed + 5]  # the new actor's first 5 commands (its integrator, the history refilling)
+    held = float(np.sqrt(np.mean(command[resumed - 1].astype(float) ** 2)))
+    print(f"restart at frame {resumed}: first changes {np.round(first[:5], 5)}, max {first.max():.5f}; normal p99 "
+          f"{normal:.5f}; the DM's command rms {held:.5f}; first policy frame {resumed + policy_frames[0]}")
+    assert first.max() <= normal
+    assert held > 3 * normal  # starting from zeros (or an intent the DM never took) would have jumped
 
 
 def test_learner_killed_actor_keeps_control_and_a_restarted_learner_resumes(services, client_bus, loop_name, plant_endpoint, tmp_path):
@@ -253,7 +299,9 @@ def test_replay_lost_with_an_expired_link_is_recovered_from_the_actor(services, 
     a = json.loads((tmp_path / "actor.json").read_text())
     lr = json.loads((tmp_path / "learner.json").read_text())
     assert lr["seq_gaps"] >= 1, "the freeze lost nothing: the test did not test recovery"
-    assert lr["replay_chunks"] == a["replay_chunks"] == shipped and lr["chunks_abandoned"] == 0
+    # at stop the actor ships its open episode too (its last row missing): one more than its status said
+    assert lr["replay_chunks"] == a["replay_chunks"] and a["replay_chunks"] in (shipped, shipped + 1)
+    assert lr["chunks_abandoned"] == 0
     assert lr["chunks_recovered"] + lr["chunks_late"] == lr["seq_gaps"] and a["replay_resent"] >= lr["chunks_recovered"]
     assert lr["rejected_chunks"] == 0 and lr["seq_restarts"] == 0
 
@@ -275,12 +323,14 @@ def _runaway_policy(cfg, cal, gain: float = 0.5) -> dict:
     return {"arch": arch, "tensors": t}
 
 
-def test_divergence_guard_hands_the_loop_to_the_integrator_until_a_newer_policy(services, client_bus, loop_name, plant_endpoint, tmp_path):
-    """A test session plays the learner and publishes a policy that pushes the DM away. The actor
-    takes it at an episode boundary; within a few frames the guard hands the loop to the integrator,
-    logs why, and keeps that version out for the following episodes; a newer version is tried at
-    the next boundary (and, as bad, guarded again). The plant never goes to safe mode."""
-    ep, frames = 200, 5000
+def test_divergence_guard_keeps_a_tripped_version_out_until_one_trained_on_the_tripped_episode(
+        services, client_bus, loop_name, plant_endpoint, tmp_path):
+    """A test session plays the learner. Version 1 pushes the DM away: the actor takes it at an
+    episode boundary and within a few frames the guard hands the loop to the integrator, logs why,
+    and keeps it out. Version 2 is newer and sound (the integrator's law as a policy) but trained on
+    episodes before the tripped one: it stays out too. Version 3, the same law trained on the tripped
+    episode, comes into the loop at the next boundary and stays. The plant never goes to safe mode."""
+    ep, frames = 200, 10_000
     common = [*TINY, "--loop", loop_name]
     plant = services("plant", ["po4ao-plant", *common, "--listen", plant_endpoint, "--frames", str(frames),
                                "--set", "plant.paced=true", "--summary-json", str(tmp_path / "plant.json")])
@@ -290,37 +340,43 @@ def test_divergence_guard_hands_the_loop_to_the_integrator_until_a_newer_policy(
     cmds = bus.subscribe(k.cmd, kind="fifo", size=100_000)
     cal = fetch_calibration(bus, k, timeout_s=60)
     assert cal is not None and bus.wait_alive(k.alive_any("actor"), timeout_s=60)
-    bad = _runaway_policy(config.load("tiny", ["po4ao.episode_frames=200"]), cal)
+    cfg = config.load("tiny", ["po4ao.episode_frames=200"])
+    bad, sound = _runaway_policy(cfg, cal), _runaway_policy(cfg, cal, gain=-0.5)  # a = +0.5 o; a = -0.5 o
     policy_pub = bus.publisher(k.policy, kind="reliable")
     assert policy_pub.wait_matched(timeout_s=30)  # the publisher's route reaches the actor
     policy_pub.put(encode(PolicyWeights(loop=loop_name, seq=0, policy_version=1, **bad)))
     st = _wait_status(bus, k, "actor", lambda s: s.counters.get("guard_events", 0) >= 1, 60)
     assert st is not None, actor.output()[-3000:]
-    guarded_in = int(st.counters["episodes"])
-    assert _wait_status(bus, k, "actor", lambda s: s.counters["episodes"] >= guarded_in + 3, 30) is not None
-    policy_pub.put(encode(PolicyWeights(loop=loop_name, seq=1, policy_version=2, **bad)))
-    assert _wait_status(bus, k, "actor", lambda s: s.counters.get("guard_events", 0) >= 2, 60) is not None
+    tripped = re.search(r"divergence guard at frame (\d+): .*? the rest of episode (\d+)", actor.output())
+    assert tripped is not None, actor.output()[-3000:]
+    trip_frame, trip_episode = int(tripped.group(1)), int(tripped.group(2))
+    assert _wait_status(bus, k, "actor", lambda s: s.counters["episodes"] >= trip_episode + 2, 30) is not None
+    policy_pub.put(encode(PolicyWeights(loop=loop_name, seq=1, policy_version=2, trained_on_episode=trip_episode - 1, **sound)))
+    st = _wait_status(bus, k, "actor", lambda s: s.counters["episodes"] >= trip_episode + 5, 30)
+    assert st is not None and st.counters["guard_events"] == 1
+    policy_pub.put(encode(PolicyWeights(loop=loop_name, seq=2, policy_version=3, trained_on_episode=trip_episode, **sound)))
     assert plant.wait(120) == 0, plant.output()[-3000:]
     assert actor.stop() == 0
 
     seen = [decode(s.payload, Cmd, loop=loop_name, n_act=N_ACT) for s in cmds.drain()]
     by_frame = {c.frame: (c.controller, c.policy_version) for c in seen}
-    po4ao = {v: sorted(f for f, (c, pv) in by_frame.items() if c == "po4ao" and pv == v) for v in (1, 2)}
-    for v in (1, 2):
-        f = po4ao[v]
-        # taken at an episode boundary, and guarded within the same episode after a few frames
-        assert f and f[0] % ep == 0 and f[-1] - f[0] + 1 == len(f) and 5 <= len(f) < 100, (v, f[:3], len(f))
-        assert by_frame.get(f[-1] + 1) == ("integrator", v)  # the rest of the episode: the integrator
-    # between the two: only the integrator, for at least 3 whole episodes (version 1 stayed out)
-    between = [by_frame[f][0] for f in range(po4ao[1][-1] + 1, po4ao[2][0]) if f in by_frame]
-    assert set(between) == {"integrator"} and po4ao[2][0] - po4ao[1][0] >= 4 * ep
+    po4ao = {v: sorted(f for f, (c, pv) in by_frame.items() if c == "po4ao" and pv == v) for v in (1, 2, 3)}
+    v1, v3 = po4ao[1], po4ao[3]
+    # version 1: taken at an episode boundary, guarded within the same episode after a few frames, never back
+    assert v1 and v1[0] % ep == 0 and v1[-1] - v1[0] + 1 == len(v1) and 5 <= len(v1) < 100, (v1[:3], len(v1))
+    assert v1[-1] < trip_frame + 1 and by_frame.get(v1[-1] + 1, ("?",))[0] == "integrator"
+    assert po4ao[2] == []  # newer, sound, but not trained on the tripped episode: never in the loop
+    # version 3: in the loop from an episode boundary to the end, unguarded
+    assert v3 and v3[0] % ep == 0 and v3 == list(range(v3[0], frames)), (v3[:3], len(v3), frames)
+    between = {by_frame[f][0] for f in range(v1[-1] + 1, v3[0]) if f in by_frame}
+    assert between == {"integrator"} and v3[0] - v1[0] >= 5 * ep
     a = json.loads((tmp_path / "actor.json").read_text())
     p = json.loads((tmp_path / "plant.json").read_text())
-    assert a["guard_events"] == 2 and a["policy_version"] == 2 and a["policy_swaps"] == 2
+    assert a["guard_events"] == 1 and a["policy_version"] == 3
     assert p["safe_mode_frames"] == 0 and p["cmd_frames"] == frames
     log_text = actor.output()
-    assert log_text.count("divergence guard at frame") == 2 and "observation power" in log_text
-    assert "policy version 1 stays out of the loop until a newer one arrives" in log_text
+    assert log_text.count("divergence guard at frame") == 1 and "observation power" in log_text
+    assert f"policy version 1 stays out of the loop until a newer one trained on episode {trip_episode} arrives" in log_text
 
 
 def test_sigterm_stops_each_service_cleanly_with_its_files_complete(services, client_bus, loop_name, plant_endpoint, tmp_path):

@@ -13,8 +13,10 @@ from po4ao.analysis import (
     check_same_turbulence, compare, controller_metrics, episode_residuals, jsonable, load, modal_psd, tilt_psd,
     write_report,
 )
+from po4ao.analysis.report import learner_windows
 from po4ao.common import config as config_mod
 from po4ao.common.telemetry import TelemetryWriter
+from po4ao.common.transport.messages import APPLIED_SOURCES
 
 T, STATS_FROM, N_MODES, N_ACT, CROP, HZ, EPISODE = 2000, 1000, 10, 12, 16, 500.0, 200
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -29,8 +31,10 @@ def _config_toml(seed: int = 7, gain: float = 0.4) -> str:
 
 
 def write_synthetic(path, residual, *, oracle=2.0, open_loop=None, modes=None, peak=0.05, dl_peak=0.2,
-                    seed=7, stats_from=STATS_FROM, policy_version=None, safe_mode=None, summary=None):
-    """A plant telemetry file with the given per-frame series (scalars broadcast over T frames)."""
+                    seed=7, stats_from=STATS_FROM, policy_version=None, safe_mode=None, summary=None,
+                    command_source=None, injected_drop=None):
+    """A plant telemetry file with the given per-frame series (scalars broadcast over T frames);
+    `command_source` and `injected_drop` only when given (a file of an older plant lacks them)."""
     residual = np.broadcast_to(np.asarray(residual, np.float32), (T,))
     oracle = np.broadcast_to(np.asarray(oracle, np.float32), (T,))
     open_loop = np.broadcast_to(np.asarray(10.0 if open_loop is None else open_loop, np.float32), (T,))
@@ -53,6 +57,10 @@ def write_synthetic(path, residual, *, oracle=2.0, open_loop=None, modes=None, p
             "obs": ((N_ACT,), np.float32, np.zeros((T, N_ACT))), "command": ((N_ACT,), np.float32, np.zeros((T, N_ACT))),
             "residual_modes_nm": ((N_MODES,), np.float32, modes),
         }
+        if command_source is not None:
+            cols["command_source"] = ((), np.uint8, np.asarray(command_source))
+        if injected_drop is not None:
+            cols["injected_drop"] = ((), np.uint8, np.asarray(injected_drop))
         for name, (shape, dtype, data) in cols.items():
             s = tw.stream("plant", name, shape, dtype, "test", "test")
             for row in data:
@@ -230,4 +238,69 @@ def test_write_report_with_only_the_integrator(tmp_path):
     assert "learning_curve.png" not in s["figures"] and "psf.png" in s["figures"]
     assert s["gap_closed"] is None
     assert (tmp_path / "run" / "report.md").is_file()
+    json.dumps(s, allow_nan=False)
+
+
+def _sources(held, safe):
+    """command_source codes: the actor's (0) except `held` frames (1) and `safe` frames (2)."""
+    src = np.zeros(T, np.uint8)
+    src[held] = APPLIED_SOURCES.index("held")
+    src[safe] = APPLIED_SOURCES.index("safe")
+    return src
+
+
+def test_frame_accounting_counts_the_telemetry_frames(tmp_path):
+    held, safe, injected = [5, 6, 7, 1200, 1201], [100, 101], [6, 7, 1200]
+    sm = np.zeros(T)
+    sm[safe] = 1
+    inj = np.zeros(T)
+    inj[injected] = 1
+    # the summary's counts differ on purpose: the per-frame telemetry is what is counted
+    p = write_synthetic(tmp_path / "t.h5", 5.0, safe_mode=sm, command_source=_sources(held, safe), injected_drop=inj,
+                        summary={"dropped_frames": 9, "cmd_frames": 1, "held_frames": 1, "injected_drops": 1})
+    t = load(p)
+    assert t.series["command_source"].dtype == np.uint8 and "command_frame" not in t.series
+    m = controller_metrics(t)
+    assert (m["answered_frames"], m["held_frames"], m["safe_mode_frames"], m["dropped_frames"], m["injected_drops"]) == \
+        (T - 7, 5, 2, 9, 3)
+
+
+def test_frame_accounting_of_an_older_file_comes_from_the_plant_summary(tmp_path):
+    p = write_synthetic(tmp_path / "old.h5", 5.0, summary={"cmd_frames": T - 4, "held_frames": 4, "dropped_frames": 4})
+    m = controller_metrics(load(p))
+    assert (m["answered_frames"], m["held_frames"], m["dropped_frames"], m["injected_drops"]) == (T - 4, 4, 4, None)
+    bare = controller_metrics(load(write_synthetic(tmp_path / "bare.h5", 5.0)))
+    assert (bare["answered_frames"], bare["held_frames"], bare["dropped_frames"], bare["injected_drops"]) == (None,) * 4
+
+
+def test_learner_windows_reads_the_counters_or_gives_none():
+    got = learner_windows({"windows_rejected": 12, "windows_rejected_held": 7, "windows_rejected_gap": 5,
+                           "windows_rejected_other": 0, "history": []})
+    assert got == {"windows_rejected": 12, "windows_rejected_held": 7, "windows_rejected_safe": None,
+                   "windows_rejected_missing": None, "windows_rejected_gap": 5, "windows_rejected_other": 0}
+    assert set(learner_windows(None).values()) == {None}
+
+
+def test_write_report_lists_frames_by_source_and_the_learners_rejected_windows(tmp_path):
+    held, safe = list(range(300, 340)), [10]
+    inj = np.zeros(T)
+    inj[300:330] = 1
+    sm = np.zeros(T)
+    sm[safe] = 1
+    files = {
+        "integrator": write_synthetic(tmp_path / "i.h5", 5.0, safe_mode=sm, command_source=_sources(held, safe),
+                                      injected_drop=inj, summary={"dropped_frames": 30}),
+        "po4ao": write_synthetic(tmp_path / "p.h5", 3.0, command_source=_sources(held[:20], []), injected_drop=inj * 0,
+                                 summary={"dropped_frames": 20}),
+    }
+    learners = {"po4ao": {"windows_rejected": 66, "windows_rejected_held": 40, "windows_rejected_safe": 6,
+                          "windows_rejected_missing": 0, "windows_rejected_gap": 20}}
+    run = tmp_path / "run"
+    s = write_report(run, files, learner_summaries=learners)
+    md = (run / "report.md").read_text()
+    assert "| integrator | 1959 | 40 | 1 | 30 | 30 | - | - | - | - | - |" in md
+    assert "| po4ao | 1980 | 20 | 0 | 20 | 0 | 66 | 40 | 6 | 0 | 20 |" in md
+    po, it = s["controllers"]["po4ao"], s["controllers"]["integrator"]
+    assert (po["windows_rejected"], po["windows_rejected_gap"], it["windows_rejected"]) == (66, 20, None)
+    assert (it["answered_frames"], it["held_frames"], it["injected_drops"]) == (T - 41, 40, 30)
     json.dumps(s, allow_nan=False)

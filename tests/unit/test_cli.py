@@ -74,3 +74,22 @@ def test_the_readme_lists_every_command():
             assert f"`{name}`" in readme, name
     for name in [*COMMANDS, *SERVICES, "scenarios", "config"]:
         assert f"`po4ao {name}" in readme, name
+
+
+def test_run_passes_fault_injection_through_to_the_plant(tmp_path):
+    """`po4ao run --set plant.inject_drop_fraction=...`: the run's config (config.toml in its folder, which
+    every service is started with) carries the injection keys, and the plant reads them from it."""
+    from po4ao.common.service import cli
+    from po4ao.compose import run
+
+    argv = ["--scenario", "tiny", "--set", "plant.inject_drop_fraction=0.05", "--set", "plant.inject_drop_burst=3"]
+    _args, cfg = cli.service_config(run.build_parser(), argv, "run")
+    path = tmp_path / "config.toml"
+    path.write_text(config.to_toml(cfg))  # as the run writes it
+    out = subprocess.run([str(BIN / "po4ao-plant"), "--scenario", str(path), "--print-config"], capture_output=True,
+                         text=True, timeout=60, check=True)
+    plant = config.from_toml(out.stdout).plant
+    assert (plant.inject_drop_fraction, plant.inject_drop_burst) == (0.05, 3)
+    bad = subprocess.run([str(BIN / "po4ao"), "run", "--scenario", "tiny", "--set", "plant.inject_drop_fraction=1.5",
+                          "--out", str(tmp_path / "never")], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "inject_drop_fraction" in bad.stderr and not (tmp_path / "never").exists()

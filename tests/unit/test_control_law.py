@@ -248,6 +248,20 @@ def test_safe_mode_missing_frames_and_clamped_commands_are_excluded():
     assert np.max(np.abs(law.block(2))) < 1e-4
 
 
+def test_held_commands_are_excluded_like_safe_mode():
+    """A held command (a missed tick, a dropped command) answers an earlier frame, not o_t: the fit
+    from telemetry leaves those frames out, as it does safe mode; the standalone loop's 'safe' source
+    (its integrator is the controller) is not excluded."""
+    from types import SimpleNamespace
+
+    safe = np.zeros(8, np.uint8)
+    safe[1] = 1
+    src = np.array([0, 2, 0, 1, 1, 0, 2, 0], np.uint8)  # actor, safe, actor, held, held, actor, standalone, actor
+    t = SimpleNamespace(series={"safe_mode": safe, "command_source": src})
+    assert list(cl.not_own_command(t)) == [False, True, False, True, True, False, False, False]
+    assert list(cl.not_own_command(SimpleNamespace(series={"safe_mode": safe}))) == [False, True] + [False] * 6
+
+
 def test_interior_restriction_of_a_local_law():
     """A purely local (diagonal) two-lag law is recovered on the fully illuminated actuators."""
     rng = np.random.default_rng(2)

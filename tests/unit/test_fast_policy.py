@@ -18,6 +18,7 @@ from po4ao.actor.fastpolicy import FastPolicy
 from po4ao.common import config
 from po4ao.common.geometry import DMGeometry
 from po4ao.common.control.networks import Policy, make_arch, modal_filter, policy_tensors
+from po4ao.common.transport import messages as m
 
 TOL = 1e-5
 
@@ -153,22 +154,24 @@ def test_episode_runner_gives_the_same_commands_with_and_without_prepare_next():
     arch = runners[0].arch
     weights = [policy_tensors(_policy(arch, 30, seed=s)) for s in (11, 12)]
     rng = np.random.default_rng(2)
-    v_prev = np.zeros(n_act)
+    applied = np.zeros(n_act, np.float32)  # the DM's command: runner 0's, as the plant would report it
     policy_frames = 0
     for t in range(5 * frames):
         if t == 0:
             assert all(r.offer_weights(arch, weights[0], 1) for r in runners)
         if t == 2 * frames + 3:  # taken at the next boundary, the history live
             assert all(r.offer_weights(arch, weights[1], 2) for r in runners)
-        o = 0.1 * rng.standard_normal(n_act) + 0.5 * v_prev
-        vs = [r.step(o.copy()) for r in runners]
+        o = (0.1 * rng.standard_normal(n_act) + 0.5 * applied).astype(np.float32)
+        obs = m.Obs(loop="t", session="p", frame=t, obs=o, residual_nm=1.0, safe_mode=False, applied_command=applied,
+                    applied_source="actor" if t else "none", applied_frame=t - 1)
+        vs = [r.step(obs) for r in runners]
         prepared = runners[0].prepare_next()  # runner 0 always, runner 1 never, runner 2: reference
-        if runners[0].controller == "po4ao":
+        if runners[0].answered_by == "po4ao":
             policy_frames += 1
             assert prepared
         np.testing.assert_array_equal(vs[0], vs[1])
         assert np.max(np.abs(vs[0] - vs[2])) <= TOL * max(np.max(np.abs(vs[2])), 1e-12) + 1e-12
-        v_prev = vs[0]
+        applied = vs[0].astype(np.float32)
     assert policy_frames >= 3 * frames - 1
     assert [r.policy_version for r in runners] == [2, 2, 2]
 

@@ -31,11 +31,13 @@ def sample(cls: type, seed: int = 0) -> M.Message:
     rng = np.random.default_rng(seed)
     env = dict(loop=LOOP, seq=42, t_ns=1_700_000_000_123_456_789)
     if cls is Obs:
-        return Obs(**env, frame=1234, obs=f32(rng, N_ACT), residual_nm=87.5, safe_mode=False)
+        return Obs(**env, frame=1234, obs=f32(rng, N_ACT), residual_nm=87.5, safe_mode=False,
+                   applied_command=f32(rng, N_ACT) * 0.1, applied_source="held", applied_frame=1230)
     if cls is Cmd:
         return Cmd(**env, frame=1234, command=f32(rng, N_ACT) * 0.1, policy_version=3, controller="po4ao")
     if cls is ReplayChunk:
         return ReplayChunk(**env, episode=7, first_frame=7000, obs=f32(rng, 50, N_ACT), actions=f32(rng, 50, N_ACT),
+                           frames=np.arange(7000, 7050, dtype=np.int64), flags=rng.integers(0, 5, 50).astype(np.uint8),
                            warmup=True, policy_version=0)
     if cls is PolicyWeights:
         arch = {"kind": "conv", "history": 8, "filters": [32, 32], "lr": 1e-3, "clip": 0.08, "bias": True,
@@ -105,7 +107,7 @@ def test_readable_by_plain_msgpack(cls):
         if isinstance(value, np.ndarray):
             arr = d[key]
             assert set(arr) == {"dtype", "shape", "data"}
-            assert arr["dtype"] == ("|b1" if value.dtype == bool else "<f4")
+            assert arr["dtype"] == value.dtype.str and arr["dtype"] in ("|b1", "<f4", "<i8", "|u1")
             assert arr["shape"] == list(value.shape)
             assert np.array_equal(np.frombuffer(arr["data"], dtype=arr["dtype"]).reshape(arr["shape"]), value)
     if cls is PolicyWeights:
@@ -434,6 +436,10 @@ def test_corrupted_payloads_never_escape_message_error():
     (Cmd, {"loop": ""}, "loop", "Cmd.loop"),
     (Obs, {"safe_mode": 0}, "type", "Obs.safe_mode"),
     (Obs, {"residual_nm": float("inf")}, "nonfinite", "Obs.residual_nm"),
+    (Obs, {"applied_command": np.zeros(N_ACT - 1, np.float32)}, "shape", "Obs.applied_command"),
+    (Obs, {"applied_source": "late"}, "field", "Obs.applied_source: 'late' is not one of actor, held, safe, none"),
+    (Obs, {"applied_frame": 1234}, "field", "Obs.applied_frame: 1234 is not before frame 1234"),
+    (Obs, {"applied_frame": -2}, "field", "Obs.applied_frame"),
     (PolicyWeights, {"tensors": {"w": np.ones(3)}}, "dtype", "PolicyWeights.tensors['w']"),
     (PolicyWeights, {"tensors": {"w": np.ones(3, np.float16)}}, "dtype", "PolicyWeights.tensors['w']"),
     (PolicyWeights, {"arch": {"blob": b"\x80"}}, "type", "PolicyWeights.arch['blob']"),
@@ -442,6 +448,12 @@ def test_corrupted_payloads_never_escape_message_error():
     (PolicyWeights, {"policy_version": 0}, "field", "PolicyWeights.policy_version"),
     (Status, {"service": "bogus"}, "field", "Status.service"),
     (ReplayChunk, {"actions": np.zeros((3, N_ACT), np.float32)}, "shape", "ReplayChunk.actions"),
+    (ReplayChunk, {"frames": np.arange(49, dtype=np.int64)}, "shape", "ReplayChunk.frames"),
+    (ReplayChunk, {"frames": np.arange(7000, 7050)[::-1].copy()}, "field", "ReplayChunk.frames: row 0 is frame 7049"),
+    (ReplayChunk, {"frames": np.r_[7000, np.arange(7000, 7049)]}, "field", "ReplayChunk.frames: not increasing"),
+    (ReplayChunk, {"frames": np.arange(7000, 7050, dtype=np.int32)}, "dtype", "ReplayChunk.frames"),
+    (ReplayChunk, {"flags": np.full(50, 5, np.uint8)}, "field", "ReplayChunk.flags: 5 is not a flag"),
+    (ReplayChunk, {"flags": np.zeros(49, np.uint8)}, "shape", "ReplayChunk.flags"),
     (Calibration, {"mask": GEOM.mask.astype(np.uint8)}, "dtype", "Calibration.mask"),
 ])
 def test_encode_rejects(cls, change, reason, words):

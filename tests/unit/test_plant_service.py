@@ -10,6 +10,10 @@ answer 1.5 periods after it (after the tick; realtime: stale in the next frame),
 'b' an answer that comes after the tick while the plant is busy (the actor takes 1.5 periods of the
 plant's own time, so the plant finds the command only once its tick has passed), 'x' the actor's
 token goes (no answer from then on).
+
+Every run also checks the Obs's applied_* fields against what the stepper applied, frame for frame
+(`_check_applied`), and the fault-injection tests check the plant's injected drops against their
+schedule, its counters and its telemetry.
 """
 
 from __future__ import annotations
@@ -17,13 +21,16 @@ from __future__ import annotations
 import heapq
 import itertools
 
+import h5py
 import numpy as np
 import pytest
 
 from po4ao.common.config import BusConfig
 from po4ao.common.transport.fakebus import FakeBus, FakeNetwork
 from po4ao.common.transport.keys import Keys
-from po4ao.common.transport.messages import Cmd, Obs, Status, decode, encode
+from po4ao.common import telemetry as telemetry_mod
+from po4ao.common.transport.messages import APPLIED_SOURCES, Cmd, Obs, Status, decode, encode
+from po4ao.plant.injection import DropInjector
 from po4ao.plant.options import PlantOptions
 from po4ao.plant.service import PlantService
 from po4ao.plant.stepper import SystemStepper
@@ -90,6 +97,10 @@ class FakeActor:
         self.bus.subscribe_callback(self.keys.obs, self._on_obs)
         self.token = None
         self.obs_frames: list[int] = []
+        self.obs: list[Obs] = []
+        """Every Obs received, decoded."""
+        self.overshoot: set[int] = set()
+        """Frames whose command puts actuator 1 past the stroke (+1.5): the plant must clamp it."""
         if join:
             self.join()
 
@@ -97,12 +108,17 @@ class FakeActor:
         self.token = self.bus.liveliness_token(self.keys.alive_token("actor", self.bus.zid))
 
     def cmd(self, frame: int, session: str | None = None) -> bytes:
+        command = np.full(self.n_act, (frame + 1) * UNIT, np.float32)
+        if frame in self.overshoot:
+            command[1] = 1.5
         return encode(Cmd(loop=LOOP, session=self.bus.zid if session is None else session, frame=frame,
-                          command=np.full(self.n_act, (frame + 1) * UNIT, np.float32), policy_version=0, controller="integrator"))
+                          command=command, policy_version=0, controller="integrator"))
 
     def _on_obs(self, sample) -> None:
-        frame = decode(sample.payload, Obs, loop=LOOP, n_act=self.n_act).frame
+        obs = decode(sample.payload, Obs, loop=LOOP, n_act=self.n_act)
+        frame = obs.frame
         self.obs_frames.append(frame)
+        self.obs.append(obs)
         what = self.pattern[frame]
         if what == "x" and self.token is not None:
             self.token.close()
@@ -123,17 +139,22 @@ class FakeActor:
 class Run:
     """A plant service on a FakeBus with a SimClock, and what it applied frame by frame."""
 
-    def __init__(self, system, frames: int, pattern: str = "", actor: bool = True, join: bool = True, wait_actor: float = 0.0):
+    def __init__(self, system, frames: int, pattern: str = "", actor: bool = True, join: bool = True, wait_actor: float = 0.0,
+                 telemetry=None):
         self.clock = SimClock()
         self.t0 = self.clock.perf_counter()
         self.net = FakeNetwork(clock=self.clock)
-        self.stepper = SystemStepper(system, frames=frames)
+        self.telemetry_path = telemetry
+        self._tw = telemetry_mod.TelemetryWriter(telemetry) if telemetry is not None else None
+        self.stepper = SystemStepper(system, frames=frames, telemetry=self._tw)
         self.applied: list[tuple[int, float, bool]] = []  # (frame, command[0], safe mode) as stepped
+        self.commands: list[np.ndarray] = []  # the whole command of each step, as given to the stepper
         advance = self.stepper.advance
 
-        def spy(command, safe_mode=False, policy_version=0):
+        def spy(command, safe_mode=False, **kw):
             self.applied.append((self.stepper.current.frame, float(command[0]), safe_mode))
-            return advance(command, safe_mode=safe_mode, policy_version=policy_version)
+            self.commands.append(np.array(command, dtype=float))
+            return advance(command, safe_mode=safe_mode, **kw)
 
         self.stepper.advance = spy
         self.bus = FakeBus(self.net, role="plant", cfg=BusConfig(loop=LOOP))
@@ -144,7 +165,14 @@ class Run:
 
     def run(self) -> dict:
         self.summary = self.service.run()
+        _check_applied(self)
+        if self._tw is not None:
+            self._tw.close()
         return self.summary
+
+    def telemetry(self) -> dict:
+        """The plant group of the run's telemetry file."""
+        return telemetry_mod.read(self.telemetry_path)["plant"]
 
     def kinds(self) -> str:
         """Per applied frame: 'c' its own command, 'h' an earlier frame's command (held), 's' safe mode."""
@@ -158,6 +186,27 @@ class Run:
         while (s := self.statuses.try_recv()) is not None:
             last = decode(s.payload, Status, loop=LOOP)
         return last
+
+
+def _check_applied(r: Run) -> None:
+    """Obs t+1 says exactly what the stepper applied for frame t: its command clamped to +-1, and, from
+    the command's value (frame t's own is (t + 1) * UNIT), 'actor' with frame t, 'held' with the earlier
+    frame it answered, or 'safe' with -1; frame 0 says 'none'. Obs.safe_mode agrees."""
+    if r.actor is None:
+        return
+    obs = r.actor.obs
+    assert [o.frame for o in obs] == list(range(len(obs))) and len(obs) == len(r.applied)
+    first = obs[0]
+    assert (first.applied_source, first.applied_frame, first.safe_mode) == ("none", -1, False)
+    assert first.applied_command.dtype == np.float32 and not first.applied_command.any()
+    for (frame, c0, safe), command, o in zip(r.applied, r.commands, obs[1:]):
+        assert o.frame == frame + 1
+        np.testing.assert_array_equal(o.applied_command, np.clip(command, -1.0, 1.0).astype(np.float32))
+        answered = round(c0 / UNIT) - 1
+        want = ("safe", -1) if safe else ("actor", frame) if answered == frame else ("held", answered)
+        assert answered < frame or safe or answered == frame
+        assert (o.applied_source, o.applied_frame) == want, frame
+        assert o.safe_mode == safe
 
 
 def _check_accounting(s: dict, frames: int) -> None:
@@ -293,3 +342,175 @@ def test_realtime_accounting_under_random_patterns(realtime, seed):
         if k == "h":  # a held tick applies the command of the tick before it
             assert r.applied[i][1] == r.applied[i - 1][1]
     assert "hhhhhs" in kinds  # this pattern also exhausts the hold at least once
+
+
+# -- applied_* --------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_applied_command_is_the_clamped_command(lockstep, realtime, mode):
+    """An actuator commanded past the stroke: the next Obs says +1, what the DM took (the check of
+    every run compares each Obs with the stepper's command clamped)."""
+    r = Run(lockstep if mode == "lockstep" else realtime, 12, "o" * 12)
+    r.actor.overshoot = {3, 4}
+    r.run()
+    assert r.commands[3][1] == pytest.approx(1.5)
+    assert r.actor.obs[4].applied_command[1] == 1.0 and r.actor.obs[5].applied_command[1] == 1.0
+    assert r.actor.obs[6].applied_command[1] == np.float32(6 * UNIT)  # frame 5: back in range
+
+
+def test_realtime_first_frames_without_an_actor_say_safe_then_actor(realtime):
+    """The actor answers from frame 3 on: Obs 1-3 say 'safe', Obs 4 'actor' with frame 3."""
+    r = Run(realtime, 10, "nnn" + "o" * 7)
+    r.run()
+    got = [(o.applied_source, o.applied_frame) for o in r.actor.obs[:6]]
+    assert got == [("none", -1), ("safe", -1), ("safe", -1), ("safe", -1), ("actor", 3), ("actor", 4)]
+
+
+# -- fault injection -----------------------------------------------------------------------------------
+
+class ScriptedDrops:
+    """An injector with a hand-written schedule: 'd' drops that frame's command, anything else keeps it."""
+
+    enabled, fraction, max_burst = True, 0.5, 8
+
+    def __init__(self, schedule: str):
+        self.schedule, self.i = schedule, 0
+
+    def reset(self, seed: int) -> None:
+        self.i = 0
+
+    def drop(self) -> bool:
+        self.i += 1
+        return self.i <= len(self.schedule) and self.schedule[self.i - 1] == "d"
+
+
+def _marks(r: Run) -> np.ndarray:
+    """The frames the telemetry marks as injected drops."""
+    return np.flatnonzero(r.telemetry()["injected_drop"])
+
+
+def test_lockstep_injected_drops_hold_the_last_command(lockstep, tmp_path):
+    """Frame 0 dropped: nothing to hold, safe mode; frames 4-5 dropped: frame 3's command held (not
+    safe mode); frame 9 dropped but unanswered: an ordinary timeout (safe), no injected drop."""
+    pattern = "o" * 9 + "n" + "o" * 4
+    drops = "d..." + "dd" + "..." + "d" + "...."
+    r = Run(lockstep, len(pattern), pattern, telemetry=tmp_path / "t.h5")
+    r.service.injector = ScriptedDrops(drops)
+    s = r.run()
+    assert r.kinds() == "s" + "ccc" + "hh" + "ccc" + "s" + "cccc"
+    _check_accounting(s, len(pattern))
+    assert (s["injected_drops"], s["dropped_frames"], s["held_frames"], s["safe_mode_frames"]) == (3, 3, 2, 2)
+    assert [(o.applied_source, o.applied_frame) for o in r.actor.obs[5:7]] == [("held", 3), ("held", 3)]
+    tm = r.telemetry()
+    assert list(_marks(r)) == [0, 4, 5]
+    assert [APPLIED_SOURCES[c] for c in tm["command_source"]] == [
+        {"c": "actor", "h": "held", "s": "safe"}[k] for k in r.kinds()]
+    assert list(tm["command_frame"][:7]) == [-1, 1, 2, 3, 3, 3, 6]
+    assert tm["injected_drop"].dtype == np.uint8
+    with h5py.File(r.telemetry_path) as f:
+        for name in ("injected_drop", "command_source", "command_frame"):
+            assert f["plant"][name].attrs["unit"] and f["plant"][name].attrs["doc"]
+    assert r.last_status().counters["injected_drops"] == 3
+
+
+def test_realtime_injected_drops_are_missed_ticks(realtime, tmp_path):
+    """Seven dropped commands in a row: held 5 ticks (cmd_timeout_s), then safe; a late answer in a
+    dropped frame is a missed tick of its own (held), not an injected drop."""
+    pattern = "oo" + "o" * 7 + "o" + "l" + "ooo"
+    drops = ".." + "d" * 7 + "." + "d" + "..."
+    r = Run(realtime, len(pattern), pattern, telemetry=tmp_path / "t.h5")
+    r.service.injector = ScriptedDrops(drops)
+    s = r.run()
+    assert r.kinds() == "cc" + "hhhhhss" + "c" + "h" + "ccc"
+    _check_accounting(s, len(pattern))
+    assert (s["injected_drops"], s["dropped_frames"], s["held_frames"], s["safe_mode_frames"], s["cmd_frames"]) == (7, 8, 6, 2, 6)
+    assert s["stale_cmds"] == 1
+    assert list(_marks(r)) == list(range(2, 9))
+
+
+@pytest.fixture
+def injecting(make_system):
+    return make_system("tiny", "plant.inject_drop_fraction=0.1", "plant.inject_drop_burst=4")
+
+
+def _schedule(fraction: float, burst: int, seed: int, frames: int) -> np.ndarray:
+    inj = DropInjector(fraction, burst, seed)
+    return np.array([inj.drop() for _ in range(frames)])
+
+
+def test_lockstep_injection_from_the_config(injecting, lockstep, tmp_path):
+    """With an actor that answers every frame, the dropped frames are exactly the seed's schedule:
+    each held (or safe when nothing is held), marked in the telemetry, counted once; the same run again
+    gives the same frames and residuals; the turbulence is the run's without injection."""
+    frames = 3000
+    r = Run(injecting, frames, "o" * frames, telemetry=tmp_path / "a.h5")
+    s = r.run()
+    _check_accounting(s, frames)
+    sched = _schedule(0.1, 4, injecting.cfg.plant.seed, frames)
+    marks = _marks(r)
+    assert list(marks) == list(np.flatnonzero(sched))
+    assert s["injected_drops"] == len(marks) == s["dropped_frames"] == s["held_frames"] + s["safe_mode_frames"]
+    assert s["cmd_frames"] == frames - len(marks)
+    kinds = np.array(list(r.kinds()))
+    assert set(kinds[marks]) <= {"h", "s"} and set(np.delete(kinds, marks)) == {"c"}
+    assert abs(len(marks) / frames - 0.1) < 0.04  # about 4 sigma for ~120 bursts
+    assert r.last_status().counters["injected_drops"] == s["injected_drops"]
+
+    again = Run(injecting, frames, "o" * frames, telemetry=tmp_path / "b.h5")
+    again.run()
+    assert list(_marks(again)) == list(marks)
+    assert np.array_equal(again.stepper.series("residual_nm"), r.stepper.series("residual_nm"))
+
+    plain = Run(lockstep, frames, "o" * frames)
+    p = plain.run()
+    assert p["injected_drops"] == 0 and p["held_frames"] == 0
+    assert np.array_equal(plain.stepper.series("open_loop_nm"), r.stepper.series("open_loop_nm"))
+    assert not np.array_equal(plain.stepper.series("residual_nm"), r.stepper.series("residual_nm"))
+
+
+def test_realtime_injection_drops_only_commands_on_time(make_system, tmp_path):
+    """Under a random answer pattern, the injected drops are the scheduled frames whose command came on
+    time; every frame is still counted once."""
+    system = make_system("tiny", 'plant.mode="realtime"', "plant.cmd_timeout_s=0.01",
+                         "plant.inject_drop_fraction=0.1", "plant.inject_drop_burst=4")
+    rng = np.random.default_rng(5)
+    frames = 600
+    pattern = "".join(rng.choice(list("olnb"), size=frames, p=[0.7, 0.1, 0.1, 0.1]))
+    r = Run(system, frames, pattern, telemetry=tmp_path / "t.h5")
+    s = r.run()
+    _check_accounting(s, frames)
+    sched = _schedule(0.1, 4, system.cfg.plant.seed, frames)
+    on_time = np.array([c == "o" for c in pattern])
+    assert list(_marks(r)) == list(np.flatnonzero(sched & on_time))
+    assert s["injected_drops"] == int(np.sum(sched & on_time)) > 0
+    assert s["cmd_frames"] == int(np.sum(on_time & ~sched))
+
+
+# -- the injector's schedule -----------------------------------------------------------------------------
+
+def test_injector_schedule_share_bursts_and_determinism():
+    frames, fraction, burst = 400_000, 0.05, 4
+    a = _schedule(fraction, burst, 11, frames)
+    # the share: ~8000 bursts, its standard deviation ~6e-4
+    assert abs(a.mean() - fraction) < 0.003
+    inj = DropInjector(fraction, burst, 11)
+    for _ in range(frames):
+        inj.drop()
+    lengths = inj.bursts
+    assert lengths[0] == 0 and np.all(lengths[1:] > 0)  # every length 1 .. burst, the longest reached
+    assert int(np.dot(np.arange(burst + 1), lengths)) >= a.sum() > int(np.dot(np.arange(burst + 1), lengths)) - burst
+    # uniform lengths: each about a quarter of the bursts
+    assert np.allclose(lengths[1:] / lengths.sum(), 1 / burst, atol=0.03)
+    # runs of dropped frames: bursts, or abutting bursts
+    edges = np.flatnonzero(np.diff(np.r_[0, a.astype(np.int8), 0]))
+    runs = edges[1::2] - edges[::2]
+    assert runs.min() == 1 and runs.max() >= burst and np.sum(runs > burst) < 0.05 * len(runs)
+    assert np.array_equal(_schedule(fraction, burst, 11, 5000), a[:5000])  # the seed's schedule
+    assert not np.array_equal(_schedule(fraction, burst, 12, 5000), a[:5000])
+
+
+def test_injector_off_draws_nothing_and_keeps_every_frame():
+    inj = DropInjector(0.0, 3, 1)
+    assert not inj.enabled and not any(inj.drop() for _ in range(1000)) and inj.bursts.sum() == 0
+    with pytest.raises(ValueError):
+        DropInjector(1.0, 1, 0)

@@ -39,7 +39,7 @@ def test_modal_filter_is_a_projector_onto_the_controlled_modes():
 
 
 def test_replay_windows_never_cross_episode_boundaries_and_respect_the_warmup_share():
-    r = Replay(10)
+    r = Replay(10, window=12)
     rng = np.random.default_rng(0)
     for e in range(3):  # frame values encode (episode, t) so a crossing window is visible
         t = np.arange(50, dtype=np.float32)
@@ -47,7 +47,7 @@ def test_replay_windows_never_cross_episode_boundaries_and_respect_the_warmup_sh
     for e in range(3, 8):
         t = np.arange(37, dtype=np.float32)
         r.add(np.tile((1000 * e + t)[:, None], (1, 4)), np.zeros((37, 4)), warmup=False)
-    obs, _ = r.sample(4000, 12, rng, warmup_share=0.25)
+    obs, _ = r.sample(4000, rng, warmup_share=0.25)
     frames = obs[:, :, 0]
     assert np.all(np.diff(frames, axis=1) == 1)  # consecutive frames of one episode, always
     episode = frames[:, 0] // 1000
@@ -92,6 +92,22 @@ def _hp(**kw) -> config.PO4AOConfig:
     for k, v in kw.items():
         setattr(hp, k, v)
     return hp
+
+
+class _DM:
+    """What the plant's Obs says of the DM, for a runner driven directly: the DM takes every command."""
+
+    def __init__(self):
+        self.frame, self.c = 0, np.zeros(N_ACT, np.float32)
+
+    def step(self, runner, o: np.ndarray) -> np.ndarray:
+        obs = m.Obs(loop="alg", session="p", frame=self.frame, obs=np.asarray(o, np.float32), residual_nm=0.0,
+                    safe_mode=False, applied_command=self.c, applied_source="actor" if self.frame else "none",
+                    applied_frame=self.frame - 1)
+        v = runner.step(obs)
+        self.c = v.astype(np.float32)
+        self.frame += 1
+        return v
 
 
 def test_dynamics_learns_a_known_linear_delayed_system():
@@ -159,10 +175,11 @@ def test_policy_optimisation_beats_the_best_integrator_on_a_delayed_sinusoid():
     trainer = Trainer(cfg.po4ao, MASK, np.eye(N_ACT), N_ACT, leak=1.0, seed=0)
     system = DelayedLinearSystem(seed=2)
     o = system.reset()
+    dm = _DM()
     residual = []
     episodes = cfg.po4ao.warmup_episodes + 14
     for _ in range(episodes * cfg.po4ao.episode_frames):
-        o = system.step(runner.step(o))
+        o = system.step(dm.step(runner, o))
         residual.append(np.mean(system.residual**2))
         rec = runner.take_finished()
         if rec is None:
@@ -171,61 +188,69 @@ def test_policy_optimisation_beats_the_best_integrator_on_a_delayed_sinusoid():
         replay_pub.put(m.encode(rec))
         while (s := replay_sub.try_recv()) is not None:
             chunk = m.decode(s.payload, m.ReplayChunk, loop="alg", n_act=N_ACT)
-            trainer.add_episode(chunk.obs, chunk.actions, chunk.warmup)
+            trainer.add_episode(chunk.obs, chunk.actions, chunk.warmup, frames=chunk.frames, flags=chunk.flags,
+                                episode=chunk.episode)
         if trainer.warmup_done:
             while trainer.pretraining:  # the learner service runs these while the loop goes on
                 trainer.train_cycle()
             for _ in range(3):
                 stats = trainer.train_cycle()
             arch, tensors = trainer.policy_message()
-            weights_pub.put(m.encode(m.PolicyWeights(loop="alg", policy_version=trainer.version, arch=arch, tensors=tensors)))
+            weights_pub.put(m.encode(m.PolicyWeights(loop="alg", policy_version=trainer.version, arch=arch, tensors=tensors,
+                                                     trained_on_episode=trainer.trained_on_episode)))
         while (s := weights_sub.try_recv()) is not None:
             w = m.decode(s.payload, m.PolicyWeights, loop="alg")
-            runner.offer_weights(w.arch, dict(w.tensors), w.policy_version)
+            runner.offer_weights(w.arch, dict(w.tensors), w.policy_version, w.trained_on_episode)
     assert runner.policy_version > 0 and stats["dynamics_loss"] < 1.0
     last = float(np.mean(residual[-3 * cfg.po4ao.episode_frames :]))
     print(f"po4ao {last:.4f} vs best integrator {best:.4f} ({last / best:.2f}x), guard events {runner.guard_events}")
     assert last < 0.5 * best, (last, best, runner.guard_events)
 
 
-def test_divergence_guard_hands_the_loop_to_the_integrator_until_a_newer_version():
-    """A policy that pushes the DM away: once the observation power stays above guard_factor x the last
-    warm-up episode's for guard_frames frames, the integrator runs the rest of the episode (recording
-    goes on), and the policy comes back only with a newer version."""
+def test_divergence_guard_hands_the_loop_to_the_integrator_until_weights_trained_on_the_tripped_episode():
+    """A policy that pushes the DM away: once the observation power stays above guard_factor x the
+    reference (the median of the unguarded episodes') for guard_frames frames, the integrator runs the
+    rest of the episode (recording goes on), and the policy comes back only with a newer version
+    trained on the episode that tripped it. An episode is closed by the first Obs of the next."""
     cfg = config.Config()
     cfg.po4ao = _hp(episode_frames=50, warmup_episodes=2, warmup_noise=0.0, guard_factor=5.0, guard_frames=3)
     runner = EpisodeRunner(cfg, MASK, np.eye(N_ACT), N_ACT)
+    dm = _DM()
     quiet = 0.01 * np.ones(N_ACT)
-    for _ in range(2 * 50):  # warm-up at a low observation power
-        runner.step(quiet)
-        runner.take_finished()
+
+    def episode(o: np.ndarray, controllers: list | None = None) -> m.ReplayChunk:
+        """The rest of the open episode, then the first frame of the next (which closes it)."""
+        for _ in range(49 if dm.frame else 50):
+            dm.step(runner, o)
+            if controllers is not None:
+                controllers.append(runner.controller)
+        dm.step(runner, quiet)
+        return runner.take_finished()
+
+    episode(quiet)
+    episode(quiet)  # warm-up at a low observation power
     assert runner.phase == "policy" and runner.reference_power == pytest.approx(1e-4)
     trainer = Trainer(cfg.po4ao, MASK, np.eye(N_ACT), N_ACT, leak=cfg.control.leak)
     arch, tensors = trainer.policy_message()
-    assert runner.offer_weights(arch, tensors, 1)
-    for _ in range(50):  # weights that arrive mid-episode wait for its end: this one stays on the integrator
-        runner.step(quiet)
-    rec = runner.take_finished()
+    assert runner.offer_weights(arch, tensors, 1, trained_on_episode=1)
+    rec = episode(quiet)  # weights that arrive mid-episode wait for its end: this one stays on the integrator
     assert rec is not None and rec.policy_version == 0 and runner.guard_events == 0  # the integrator ran it
     assert runner.controller == "po4ao" and runner.policy_version == 1  # swapped at the boundary
     loud = 10 * quiet  # power 100x the reference
-    controllers = []
-    for _ in range(50):
-        runner.step(loud)
-        controllers.append(runner.controller)
-    rec = runner.take_finished()
-    assert rec.policy_version == 1 and runner.guard_events == 1 and rec.obs.shape == (50, N_ACT)  # recorded through the switch
+    controllers: list = []
+    rec = episode(loud, controllers)
+    assert rec.episode == 3 and rec.policy_version == 1 and runner.guard_events == 1 and rec.obs.shape == (50, N_ACT)
     assert controllers[:2] == ["po4ao", "po4ao"] and controllers[2] == "integrator"  # third loud frame trips it
-    assert runner.suspended_version == 1
-    for _ in range(50):  # next episode, no new version: still the integrator, however quiet
-        runner.step(quiet)
-    rec = runner.take_finished()
+    assert runner.suspended_version == 1 and runner.tripped_episode == 3
+    assert (rec.flags[:4] == m.FLAG_POLICY).all() and (rec.flags[4:] == m.FLAG_INTEGRATOR).all()
+    rec = episode(quiet)  # next episode, no new version: still the integrator, however quiet
     assert rec.policy_version == 0 and runner.guard_events == 1 and runner.controller == "integrator"
-    assert runner.offer_weights(arch, tensors, 2)
-    for _ in range(50):
-        runner.step(quiet)
-    runner.take_finished()
-    assert runner.policy_version == 2 and runner.controller == "po4ao"  # the newer version is back in the loop
+    assert runner.offer_weights(arch, tensors, 2, trained_on_episode=2)  # newer, but not trained on episode 3
+    episode(quiet)
+    assert runner.policy_version == 2 and runner.controller == "integrator"
+    assert runner.offer_weights(arch, tensors, 3, trained_on_episode=4)
+    episode(quiet)
+    assert runner.policy_version == 3 and runner.controller == "po4ao"  # the newer version is back in the loop
 
 
 def test_trainer_refuses_short_episodes_and_trains_when_warmup_episodes_were_missed():

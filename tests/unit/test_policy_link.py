@@ -1,7 +1,9 @@
-"""The policy link on the fake bus: the client's newest-first delivery and its counters, the held
-version it answers; the publisher's latest queryable and its numbering after the loop's newest."""
+"""The policy link on the fake bus: the client's builder (only the newest built), its delivery and
+its counters, the held version it answers; the publisher's latest queryable and its numbering after the loop's newest."""
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 
@@ -16,20 +18,35 @@ ARCH = {"kind": "test", "n_act": 3}
 OTHER = {"kind": "test", "n_act": 4}
 
 
+def _until(cond, timeout_s: float = 10.0) -> None:
+    """Return once `cond()` holds (the client's threads), failing after `timeout_s` [s]."""
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < deadline, "condition not met in time"
+        time.sleep(0.001)  # the poll period of this deadline-bounded wait
+
+
 def _tensors(version: int) -> dict:
     return {"w": np.full(3, float(version), np.float32)}
 
 
 class _Runner:
-    """The runner's rule: newer than the newest taken, and of its architecture."""
+    """The runner's rule: built only for its architecture; taken if newer than the newest taken."""
 
     def __init__(self):
         self.taken: list[int] = []
+        self.built: list[int] = []
 
-    def offer_weights(self, arch, tensors, version) -> bool:
-        if arch != ARCH or (self.taken and version <= self.taken[-1]):
+    def build_policy(self, arch, tensors):
+        if arch != ARCH:
+            return None
+        self.built.append(int(tensors["w"][0]))
+        return ("built", int(tensors["w"][0]))
+
+    def offer_policy(self, built, version, trained_on_episode) -> bool:
+        if self.taken and version <= self.taken[-1]:
             return False
-        assert float(tensors["w"][0]) == version
+        assert built == ("built", version) and trained_on_episode == 10 * version
         self.taken.append(version)
         return True
 
@@ -39,8 +56,9 @@ def test_the_client_offers_the_newest_first_and_counts_every_message_once():
     k = Keys(LOOP)
     with FakeBus(net, role="learner", cfg=BusConfig(loop=LOOP)) as lr, FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP)) as actor:
         learner = PolicyPublisher(lr, k).start()
-        learner.publish(2, ARCH, _tensors(2))  # what a starting actor finds at learner/policy/latest
-        client, runner = PolicyClient(actor, k), _Runner()
+        learner.publish(2, ARCH, _tensors(2), trained_on_episode=20)  # what a starting actor finds at learner/policy/latest
+        runner = _Runner()
+        client = PolicyClient(actor, k, build=runner.build_policy)
 
         def held() -> int:
             (reply,) = lr.get(k.policy_held(actor.zid))
@@ -48,21 +66,28 @@ def test_the_client_offers_the_newest_first_and_counts_every_message_once():
             assert answer.session == actor.zid
             return answer.policy_version
 
-        assert client.start() == 1 and client.waiting and held() == 0
-        client.deliver(runner.offer_weights)
+        assert client.start() == 1 and client.settle() and client.waiting and held() == 0
+        client.deliver(runner.offer_policy)
         assert runner.taken == [2] and held() == 2 and not client.waiting
         # between two frames: an old one, a good one, a newer one of another architecture, garbage
         pub = lr.publisher(k.policy, kind="reliable")
         for version, arch in ((1, ARCH), (4, ARCH), (3, ARCH), (5, OTHER)):
-            pub.put(m.encode(m.PolicyWeights(loop=LOOP, policy_version=version, arch=arch, tensors=_tensors(version))))
+            pub.put(m.encode(m.PolicyWeights(loop=LOOP, policy_version=version, arch=arch, tensors=_tensors(version),
+                                             trained_on_episode=10 * version)))
         pub.put(b"\x93\x01")
-        client.deliver(runner.offer_weights)
-        # 5 refused (architecture), 4 taken; 3 and 1 never offered: a newer one was taken
-        assert runner.taken == [2, 4] and held() == 4
-        client.deliver(runner.offer_weights)  # nothing waits: nothing happens
+        # one frame loop's pause: the builder has built the newest it could before the loop takes it
+        _until(lambda: client.counters.weights_received + client.counters.rejected_weights.total == 6)
+        assert client.settle()
+        client.deliver(runner.offer_policy)
+        # 5 refused (architecture), 1 refused (not newer than 2), 4 built and taken; 3 superseded
+        # (built or not, depending on when it came: never offered); the same counts in any order
+        assert runner.taken == [2, 4] and held() == 4 and 1 not in runner.built and 5 not in runner.built
+        client.deliver(runner.offer_policy)  # nothing waits: nothing happens
         c = client.counters.status()
         assert (c["weights_received"], c["weights_from_query"], c["weights_offered"], c["weights_refused"],
-                c["weights_superseded"], c["rejected_weights"], c["rejected_weights_msgpack"]) == (5, 1, 2, 1, 2, 1, 1)
+                c["weights_superseded"], c["rejected_weights"], c["rejected_weights_msgpack"]) == (5, 1, 2, 2, 1, 1, 1)
+        assert c["weights_built"] in (2, 3)
+        client.close()
 
 
 def test_the_publisher_answers_latest_and_numbers_after_the_newest_version_on_the_loop():
@@ -72,11 +97,13 @@ def test_the_publisher_answers_latest_and_numbers_after_the_newest_version_on_th
             FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP)) as actor_bus:
         first = PolicyPublisher(a, k).start()
         assert a.get(k.policy_latest) == [] and first.newest_on_loop() == 0  # nothing anywhere yet
-        client, runner = PolicyClient(actor_bus, k), _Runner()
+        runner = _Runner()
+        client = PolicyClient(actor_bus, k, build=runner.build_policy)
         client.start()
-        first.publish(6, ARCH, _tensors(6))
-        first.publish(6, ARCH, _tensors(6), reannounce=True)  # a resumed version announced again: not counted
-        client.deliver(runner.offer_weights)
+        first.publish(6, ARCH, _tensors(6), trained_on_episode=60)
+        first.publish(6, ARCH, _tensors(6), trained_on_episode=60, reannounce=True)  # a resumed version announced again: not counted
+        _until(lambda: client.waiting)
+        client.deliver(runner.offer_policy)
         assert client.held == 6 and first.counters.versions_published == 1
         (latest,) = actor_bus.get(k.policy_latest)
         assert m.decode(latest, m.PolicyWeights, loop=LOOP).policy_version == 6
@@ -87,7 +114,9 @@ def test_the_publisher_answers_latest_and_numbers_after_the_newest_version_on_th
         a.close()
         assert second.newest_on_loop() == 6
         # its own latest does not count; a newer one taken by the actor does
-        second.publish(9, ARCH, _tensors(9))
+        second.publish(9, ARCH, _tensors(9), trained_on_episode=90)
         assert second.newest_on_loop() == 6
-        client.deliver(runner.offer_weights)
+        _until(lambda: client.waiting)
+        client.deliver(runner.offer_policy)
         assert second.newest_on_loop() == 9
+        client.close()

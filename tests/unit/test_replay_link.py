@@ -27,7 +27,9 @@ def _until(cond, timeout_s: float = 10.0) -> None:
 def _episode(episode: int, frames: int = 10, fill: float = 0.0) -> m.ReplayChunk:
     """A runner's record: the envelope left for the sender."""
     return m.ReplayChunk(loop="", episode=episode, first_frame=frames * episode, obs=np.full((frames, N_ACT), fill, np.float32),
-                         actions=np.zeros((frames, N_ACT), np.float32), warmup=True, policy_version=0)
+                         actions=np.zeros((frames, N_ACT), np.float32),
+                         frames=np.arange(frames * episode, frames * (episode + 1), dtype=np.int64),
+                         flags=np.full(frames, m.FLAG_INTEGRATOR, np.uint8), warmup=True, policy_version=0)
 
 
 def test_seq_tracker_gaps_restarts_duplicates():
@@ -110,6 +112,7 @@ def test_receiver_recovers_a_gap_and_a_trailing_loss_from_the_senders_queryables
     def chunk(seq: int) -> bytes:
         return m.encode(m.ReplayChunk(loop=LOOP, session=actor.zid, seq=seq, episode=seq, first_frame=10 * seq,
                                       obs=np.full((10, N_ACT), seq, np.float32), actions=np.zeros((10, N_ACT), np.float32),
+                                      frames=np.arange(10 * seq, 10 * seq + 10), flags=np.zeros(10, np.uint8),
                                       warmup=True, policy_version=0))
 
     asked: list[bytes] = []

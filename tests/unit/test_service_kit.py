@@ -16,7 +16,7 @@ from po4ao.common.transport import messages as m
 from po4ao.common.service.affinity import AffinityError, available_cpus, pin_to_cpu
 from po4ao.common.config import BusConfig
 from po4ao.common.transport.fakebus import FakeBus, FakeNetwork
-from po4ao.common.control.integrator import Integrator
+from po4ao.common.control.integrator import integrator_step
 from po4ao.common.transport.keys import Keys
 from po4ao.common.service.latency import LatencyRing
 from po4ao.actor.options import ActorOptions
@@ -170,7 +170,7 @@ def test_checkpoint_is_atomic_and_round_trips(tmp_path, monkeypatch):
 
 def test_both_runners_implement_the_whole_runner_protocol_and_the_integrator_law_is_one():
     """The frame loop asks no runner what it can do; in warm-up without noise PO4AO's runner gives
-    exactly the plant's integrator (the one law of po4ao.common.control.integrator)."""
+    the plant's integrator (the one law of po4ao.common.control.integrator), from the DM's command."""
     from po4ao.actor.episodes import EpisodeRunner
     from po4ao.actor.runner import IntegratorRunner, Runner
 
@@ -179,17 +179,25 @@ def test_both_runners_implement_the_whole_runner_protocol_and_the_integrator_law
     cfg = _cfg("po4ao.warmup_noise=0.0", "po4ao.warmup_episodes=3")
     runners = [IntegratorRunner(cfg, n), EpisodeRunner(cfg, cal.mask, cal.modal_basis, cal.n_controlled)]
     assert all(isinstance(r, Runner) for r in runners)
-    ref = Integrator(n, cfg.control.gain, cfg.control.leak)
     rng = np.random.default_rng(1)
-    for _ in range(25):
-        o = 0.3 * rng.standard_normal(n)  # large enough to hit the +-1 clamp
-        want = ref.step(o)
-        for r in runners:
-            assert np.array_equal(r.step(o), want)
+    applied = np.zeros(n, np.float32)  # the DM takes every command: the next Obs says so
+    for t in range(25):
+        o = (0.3 * rng.standard_normal(n)).astype(np.float32)  # large enough to hit the +-1 clamp
+        obs = m.Obs(loop=LOOP, session="p", frame=t, obs=o, residual_nm=1.0, safe_mode=False, applied_command=applied,
+                    applied_source="actor" if t else "none", applied_frame=t - 1)
+        want = integrator_step(applied.astype(float), o.astype(float), cfg.control.gain, cfg.control.leak)
+        vs = [r.step(obs) for r in runners]
+        for r, v in zip(runners, vs):
+            np.testing.assert_allclose(v, want, rtol=1e-6, atol=1e-7)  # float32 o_t in the warm-up's a_t
             r.prepare_next()
+        assert np.array_equal(vs[0], want)
+        applied = vs[0].astype(np.float32)
     chunks = [r.take_finished() for r in runners]
     assert chunks[0] is None and runners[0].episode == runners[1].episode == 2
-    assert not runners[0].offer_weights({}, {}, 1) and runners[0].policy_version == 0
+    assert chunks[1].episode == 0 and list(chunks[1].flags) == [m.FLAG_INTEGRATOR] * 10
+    assert runners[0].counters["rows_integrator"] == runners[1].counters["rows_integrator"] == 24
+    assert runners[0].build_policy({}, {}) is None and not runners[0].offer_policy(object(), 1)
+    assert runners[0].policy_version == 0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -225,16 +233,22 @@ class _Plant:
         self.cmds = self.bus.subscribe(self.k.cmd, kind="fifo")
         self.n_act = int(cal.mask.sum())
         self.seq = 0
+        self.applied, self.applied_frame = np.zeros(self.n_act, np.float32), -1  # the DM: the last Cmd taken
 
     def obs(self, frame: int, o: np.ndarray, n_act: int | None = None) -> None:
+        f = self.applied_frame
+        source = "none" if f < 0 or f >= frame else "actor" if f == frame - 1 else "held"
         self.obs_pub.put(m.encode(m.Obs(loop=LOOP, session=self.bus.zid, seq=self.seq, frame=frame, obs=np.asarray(o, np.float32),
-                                        residual_nm=1.0, safe_mode=False)))
+                                        residual_nm=1.0, safe_mode=False, applied_command=self.applied,
+                                        applied_source=source, applied_frame=f if source != "none" else -1)))
         self.seq += 1
 
     def cmd(self, timeout_s: float = 10.0) -> m.Cmd:
         s = self.cmds.recv(timeout_s=timeout_s)
         assert s is not None, "no command"
-        return m.decode(s.payload, m.Cmd, loop=LOOP, n_act=self.n_act)
+        c = m.decode(s.payload, m.Cmd, loop=LOOP, n_act=self.n_act)
+        self.applied, self.applied_frame = np.clip(c.command, -1, 1).astype(np.float32), c.frame
+        return c
 
 
 def _until(cond, timeout_s: float = 10.0) -> None:
@@ -264,21 +278,22 @@ def test_actor_integrator_answers_every_frame_and_rejects_bad_obs():
         svc = ActorService(cfg, bus, Keys(LOOP), ActorOptions(controller="integrator", frames=30))
         thread, out = _start(svc)
         assert plant.bus.wait_alive(plant.k.alive_any("actor"), timeout_s=10)
-        ref = Integrator(n, cfg.control.gain, cfg.control.leak)
         rng = np.random.default_rng(0)
         for f in range(30):
             o = (0.01 * rng.standard_normal(n)).astype(np.float32)
             if f == 5:
-                plant.obs_pub.put(m.encode(m.Obs(loop=LOOP, frame=f, obs=np.zeros(n - 1, np.float32),
-                                                 residual_nm=1.0, safe_mode=False)))  # wrong actuator count
+                plant.obs_pub.put(m.encode(m.Obs(loop=LOOP, frame=f, obs=np.zeros(n - 1, np.float32), residual_nm=1.0,
+                                                 safe_mode=False, applied_command=np.zeros(n - 1, np.float32),
+                                                 applied_source="none", applied_frame=-1)))  # wrong actuator count
                 _until(lambda: svc.counters.rejected_obs.total == 1)
                 plant.obs_pub.put(b"\x01garbage")
                 _until(lambda: svc.counters.rejected_obs.total == 2)
+            want = integrator_step(plant.applied.astype(float), o.astype(float), cfg.control.gain, cfg.control.leak)
             plant.obs(f, o)
             c = plant.cmd()
             assert c.frame == f and c.controller == "integrator" and c.policy_version == 0
             assert c.session == bus.zid  # the plant applies a Cmd only when this names an actor token's session
-            np.testing.assert_allclose(c.command, ref.step(o.astype(float)), rtol=1e-6, atol=1e-7)
+            np.testing.assert_array_equal(c.command, want.astype(np.float32))  # from the DM's command
             if f == 7:
                 plant.obs(7, o)  # duplicate frame: skipped, never answered twice
                 _until(lambda: svc.counters.stale_obs == 1)
@@ -310,7 +325,8 @@ def test_actor_answers_only_plant_sessions_and_follows_a_restarted_plant():
             plant.obs(f, o)
             assert plant.cmd().frame == f
         stranger.publisher(plant.k.obs, kind="latest").put(m.encode(m.Obs(loop=LOOP, session=stranger.zid, frame=4, obs=o,
-                                                                                   residual_nm=1.0, safe_mode=False)))
+                                                                                   residual_nm=1.0, safe_mode=False, applied_command=o,
+                                                                                   applied_source="none", applied_frame=-1)))
         _until(lambda: svc.counters.rejected_obs.by_reason["publisher"] == 1)
         plant.bus.close()  # the plant stops; a new one starts from frame 0
         plant2 = _Plant(net, cal)
@@ -334,7 +350,9 @@ def test_every_obs_of_a_burst_is_answered_or_counted_skipped_even_when_the_ring_
         svc = ActorService(_cfg(), bus, Keys(LOOP), ActorOptions(controller="integrator"))
         thread, out = _start(svc)
         assert plant.bus.wait_alive(plant.k.alive_any("actor"), timeout_s=10)
-        for f in range(200):
+        plant.obs(0, o)
+        assert plant.cmd().frame == 0  # the history starts at frame 0
+        for f in range(1, 200):
             plant.obs(f, o)
         c = svc.counters
         _until(lambda: c.frames + c.skipped_obs == 200)
@@ -342,6 +360,12 @@ def test_every_obs_of_a_burst_is_answered_or_counted_skipped_even_when_the_ring_
         thread.join(10)
     s = out["summary"]
     assert s["frames"] + s["skipped_obs"] == 200 and s["frames"] >= 1 and s["stale_obs"] == s["rejected_obs"] == 0
+    # every frame is one row of the runner's history: the skipped ones that were read entered it
+    # (observe; held: nothing here takes the commands after frame 0's), the overwritten ones and
+    # those before a gap are missing rows, and so is the last (never final)
+    rows = [s[f"rows_{name}"] for name in m.REPLAY_FLAGS]
+    assert sum(rows) == 200 and s["rows_missing"] >= s["missed_frames"] + 1
+    assert s["rows_held"] + s["rows_integrator"] + s["rows_missing"] == 200 and s["rows_integrator"] <= 1
 
 
 def test_actor_po4ao_swaps_weights_at_episode_boundaries_and_ships_replay():
@@ -374,6 +398,8 @@ def test_actor_po4ao_swaps_weights_at_episode_boundaries_and_ships_replay():
             if f == 12:  # mid-episode 1 (the first policy episode): kept for the boundary at frame 20
                 policy_pub.put(weights(1))
                 policy_pub.put(weights(3, {**arch, "filters": 16}))  # another architecture: refused
+                pc = svc.policy.counters
+                _until(lambda: pc.weights_built + pc.weights_refused == 2)  # on the builder thread, off the loop
             plant.obs(f, np.full(n, 1e-3, np.float32))
             c = plant.cmd()
             versions.append((c.policy_version, c.controller))
@@ -399,6 +425,45 @@ def test_actor_po4ao_swaps_weights_at_episode_boundaries_and_ships_replay():
     learner.close()
 
 
+def test_an_actor_that_starts_while_a_policy_exists_resumes_on_it():
+    """Weights at learner/policy/latest when the actor starts: no warm-up episode, episodes numbered
+    after the one the policy was trained on, the integrator until the history is full (k + 1
+    frames), then the policy; the first command starts from the DM's command."""
+    from po4ao.actor.service import ActorService
+    from po4ao.common.control.networks import Policy, make_arch, modal_filter, policy_tensors
+    from po4ao.common.transport.policy_link import PolicyPublisher
+
+    net = FakeNetwork()
+    cal = _calibration()
+    plant = _Plant(net, cal)
+    n = plant.n_act
+    cfg = _cfg()
+    hp = cfg.po4ao
+    k = Keys(LOOP)
+    arch = make_arch(cal.mask, hp.history, hp.filters, hp.action_clip)
+    policy = Policy(arch, modal_filter(cal.modal_basis, cal.n_controlled))
+    with FakeBus(net, role="learner", cfg=BusConfig(loop=LOOP)) as learner:
+        replay = learner.subscribe(k.replay, kind="fifo")
+        PolicyPublisher(learner, k).start().publish(5, arch, policy_tensors(policy), trained_on_episode=30)
+        plant.applied = np.full(n, 0.25, np.float32)  # what the DM holds from before
+        with FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP)) as bus:
+            svc = ActorService(cfg, bus, k, ActorOptions(controller="po4ao", frames=25))
+            thread, out = _start(svc)
+            assert plant.bus.wait_alive(k.alive_any("actor"), timeout_s=10)
+            cmds = []
+            for f in range(25):
+                plant.obs(f, np.full(n, 1e-3, np.float32))
+                cmds.append(plant.cmd())
+            thread.join(10)
+        chunks = [m.decode(x.payload, m.ReplayChunk, loop=LOOP, n_act=n) for x in replay.drain()]
+    s = out["summary"]
+    assert s["resumed_version"] == 5 and s["phase"] == "policy" and s["history_refill_frames"] == hp.history
+    assert [(c.controller, c.policy_version) for c in cmds] == [("integrator", 0)] * 4 + [("po4ao", 5)] * 21
+    assert np.max(np.abs(cmds[0].command - 0.25)) < 0.01  # from the DM's command: no jump to zero
+    assert [c.episode for c in chunks] == [31, 32] and not any(c.warmup for c in chunks)  # the rest: too short
+    assert [c.policy_version for c in chunks] == [5, 5] and s["unshipped_rows"] == 5
+
+
 class _StubTrainer:
     """Trainer stand-in: warm-up done after `need` warm-up episodes; each cycle makes a version."""
 
@@ -406,17 +471,21 @@ class _StubTrainer:
         self.need, self.warm, self.other, self.version = need, 0, 0, 0
 
     pretraining = False
+    trained_on_episode = -1
 
     @property
     def warmup_done(self) -> bool:
         return self.warm >= self.need
 
-    def add_episode(self, obs, actions, warmup):
-        assert obs.shape == actions.shape
+    def add_episode(self, obs, actions, warmup, *, frames, flags, episode):
+        from po4ao.learner.replay import valid_starts
+
+        assert obs.shape == actions.shape and frames.shape == flags.shape == obs.shape[:1]
         if warmup:
             self.warm += 1
         else:
             self.other += 1
+        return valid_starts(frames, flags, 3)[1]
 
     def train_cycle(self):
         time.sleep(0.01)  # a training cycle takes time: the service runs while it trains
@@ -446,6 +515,7 @@ def test_learner_trains_after_warmup_publishes_versions_and_answers_latest():
         for seq, warm in ((0, True), (1, True), (3, False)):
             replay_pub.put(m.encode(m.ReplayChunk(loop=LOOP, seq=seq, episode=seq, first_frame=10 * seq,
                                                   obs=np.zeros((10, n), np.float32), actions=np.zeros((10, n), np.float32),
+                                                  frames=np.arange(10 * seq, 10 * seq + 10), flags=np.zeros(10, np.uint8),
                                                   warmup=warm, policy_version=0)))
         thread.join(20)
         assert not thread.is_alive()
@@ -515,8 +585,9 @@ def test_the_learners_recovery_and_version_numbering_keep_working_when_the_actor
     frame = 0
 
     def episodes(count: int) -> None:
+        """`count` episodes, and the first frame of the next: it makes the last one's last row final."""
         nonlocal frame
-        for _ in range(count * hp.episode_frames):
+        for _ in range(count * hp.episode_frames + 1):
             plant.obs(frame, o)
             assert plant.cmd().frame == frame
             frame += 1
