@@ -453,14 +453,3 @@ class Bus(HandleOwner):
 
         zsub = self._session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
         return self._track(Handle(zsub.undeclare, key=key_expr))
-
-    def wait_alive(self, key_expr: str, *, timeout_s: float) -> bool:
-        """Wait up to `timeout_s` [s] for a live token matching `key_expr`; True if one is (or becomes) alive."""
-        ev = threading.Event()
-
-        def on_change(_key: str, alive: bool) -> None:
-            if alive:
-                ev.set()
-
-        with self.watch_liveliness(key_expr, on_change):
-            return ev.wait(timeout_s)

@@ -379,6 +379,18 @@ class HandleOwner:
                 log.exception("closing %r failed", h)
         return True
 
+    def wait_alive(self, key_expr: str, *, timeout_s: float) -> bool:
+        """Wait up to `timeout_s` [s] for a live token matching `key_expr`; True if one is (or becomes)
+        alive. Built on the bus's own `watch_liveliness` (Bus and FakeBus alike)."""
+        ev = threading.Event()
+
+        def on_change(_key: str, alive: bool) -> None:
+            if alive:
+                ev.set()
+
+        with self.watch_liveliness(key_expr, on_change):  # type: ignore[attr-defined]
+            return ev.wait(timeout_s)
+
     def __enter__(self):
         return self
 

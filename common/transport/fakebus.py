@@ -280,14 +280,3 @@ class FakeBus(HandleOwner):
         check_key_expr(key_expr)
         i = self.network._add_watcher(key_expr, callback)
         return self._track(Handle(lambda: self.network._remove_watcher(i), key=key_expr))
-
-    def wait_alive(self, key_expr: str, *, timeout_s: float) -> bool:
-        """Wait up to `timeout_s` [s] for a live token matching `key_expr` (another thread may declare it)."""
-        ev = threading.Event()
-
-        def on_change(_key: str, alive: bool) -> None:
-            if alive:
-                ev.set()
-
-        with self.watch_liveliness(key_expr, on_change):
-            return ev.wait(timeout_s)
