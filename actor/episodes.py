@@ -42,7 +42,7 @@ import numpy as np
 
 from po4ao.common.config import Config
 from po4ao.common.control.integrator import leaky_command
-from po4ao.common.control.networks import make_arch, modal_filter, same_architecture
+from po4ao.common.control.networks import make_arch, modal_projection, same_architecture
 from po4ao.common.transport.messages import FLAG_INTEGRATOR, FLAG_MISSING, FLAG_POLICY, Obs, ReplayChunk
 
 from .controllers import IntegratorController, PO4AOController
@@ -68,7 +68,7 @@ class EpisodeRunner:
         self.k = int(hp.history)
         self.n_act = n_act = int(np.asarray(mask).sum())
         self.arch = make_arch(mask, hp.history, hp.filters, hp.action_clip)
-        self.filter = modal_filter(modal_basis, n_controlled)
+        self.modal_q = modal_projection(modal_basis, n_controlled)  # the modal filter is Q Q^T
         self.integrator = IntegratorController(cfg.control.gain)
         self.po4ao = PO4AOController(self.arch, fast=fast)
         self.rng = np.random.default_rng(hp.seed + 1)
@@ -232,7 +232,8 @@ class EpisodeRunner:
         else:
             a = self.integrator.step(o)
             if self._sigma > 0:
-                a = a + self.filter @ (self._sigma * self.rng.standard_normal(self.n_act))
+                noise = self._sigma * self.rng.standard_normal(self.n_act)
+                a = a + self.modal_q @ (self.modal_q.T @ noise)  # projected on the controlled modes
         c = self.dm.command  # the DM's command c_(t-1)
         v = leaky_command(c.astype(np.float64), a, self.leak)
         np.copyto(self._v32, v)  # as it goes out (float32): what the DM will take, if it takes it

@@ -69,8 +69,9 @@ class PackedPolicy:
             w3 = c3.weight.detach().to(torch.float32)[0]  # (F, 3, 3)
             self.w3 = (w3.permute(1, 2, 0).reshape(9, f) / a_max).contiguous()  # row = tap (ky, kx)
             self.b3 = float(c3.bias.detach()[0]) / a_max
-            out = policy.modal_filter_t.detach().to(torch.float32) * (a_max * float(policy.act_scale))
-            self.out_mv = out.T.contiguous()  # a = out_mv @ tanh(.): y @ modal_filter_t as a matrix-vector product
+            q = policy.modal_q.detach().to(torch.float64)
+            out = (q @ q.T) * (a_max * float(policy.act_scale))  # the modal filter (symmetric)
+            self.out_mv = out.to(torch.float32).contiguous()  # a = out_mv @ tanh(.) as a matrix-vector product
         self.arch = dict(arch)
 
 

@@ -51,7 +51,7 @@ from po4ao.actor.placement import place_actor  # noqa: E402
 from po4ao.common.service.affinity import available_cpus  # noqa: E402
 from po4ao.common import config  # noqa: E402
 from po4ao.common.geometry import DMGeometry  # noqa: E402
-from po4ao.common.control.networks import Policy, make_arch, modal_filter, policy_tensors  # noqa: E402
+from po4ao.common.control.networks import Policy, make_arch, modal_projection, policy_tensors  # noqa: E402
 
 N_ACROSS, N_VALID, N_CONTROLLED = 17, 241, 209
 EPISODE = 100
@@ -72,7 +72,7 @@ def measure(history: int, filters: int, frames: int, rng: np.random.Generator,
                                   f"po4ao.episode_frames={EPISODE}", "po4ao.guard_factor=1e30"])
     hp = cfg.po4ao
     arch = make_arch(mask, hp.history, hp.filters, hp.action_clip)
-    policy = Policy(arch, modal_filter(basis, N_CONTROLLED))
+    policy = Policy(arch, modal_projection(basis, N_CONTROLLED))
     policy.obs_scale.fill_(0.01)
     policy.act_scale.fill_(0.004)
     policy.eval()

@@ -24,10 +24,12 @@ import torch
 
 log = logging.getLogger(__name__)
 
-FORMAT = 2
-"""Version of the checkpoint file layout (the wrapper around the Trainer's state_dict). 2: the replay
-keeps each row's plant frame and flag, and actions are the DM's (format 1 held the actor's intent,
-no flags: such a replay cannot be told apart from one with held frames, so it is refused)."""
+FORMAT = 3
+"""Version of the checkpoint file layout (the wrapper around the Trainer's state_dict). 3: the policy
+holds its modal filter as the thin factor Q (n_act x m), format 2's as the n_act x n_act matrix.
+2: the replay keeps each row's plant frame and flag, and actions are the DM's (format 1 held the
+actor's intent, no flags: such a replay cannot be told apart from one with held frames, so it is
+refused)."""
 
 
 class CheckpointError(RuntimeError):

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from po4ao.common.config import PO4AOConfig
-from po4ao.common.control.networks import Dynamics, Policy, make_arch, modal_filter, policy_tensors, to_grid
+from po4ao.common.control.networks import Dynamics, Policy, make_arch, modal_projection, policy_tensors, to_grid
 
 from .replay import Replay, WindowCounts, state_from_rows
 
@@ -44,7 +44,7 @@ class Trainer:
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.arch = make_arch(mask, hp.history, hp.filters, hp.action_clip)
-        self.policy = Policy(self.arch, modal_filter(modal_basis, n_controlled)).to(self.device)
+        self.policy = Policy(self.arch, modal_projection(modal_basis, n_controlled)).to(self.device)
         self.dynamics = Dynamics(self.arch, hp.ensemble).to(self.device)
         self.policy_opt = torch.optim.Adam(self.policy.parameters(), lr=hp.learning_rate)
         self.dynamics_opt = torch.optim.Adam(self.dynamics.parameters(), lr=hp.learning_rate)

@@ -7,7 +7,9 @@ warm-up standard deviations:  [o_t, o_(t-1), ..., o_(t-k+1), a_(t-1), ..., a_(t-
 
 - Policy: 3 conv layers 3x3 (F filters, leaky ReLU), output soft-clipped to +-a_max
   (a_max tanh(y / a_max)), then the modal filter F = M M^+ on the valid actuators, which keeps the
-  action in the span of the controlled KL modes.
+  action in the span of the controlled KL modes. F is an orthogonal projector, kept as Q (n_act x m,
+  orthonormal columns spanning the m controlled modes: F = Q Q^T) and applied as two thin products:
+  2 n_act m multiply-adds and n_act m numbers instead of n_act^2 (what lets ELT-size DMs fit).
 - Dynamics: an ensemble of E networks of the same kind with the candidate action a_t as one more
   input channel, predicting o_(t+1) as o_t plus a learned increment.
 """
@@ -26,8 +28,31 @@ ARCH_KEYS = ("kind", "n_across", "n_act", "history", "filters", "action_clip")
 
 def modal_filter(modal_basis: np.ndarray, n_controlled: int) -> np.ndarray:
     """F = M M^+ (n_act, n_act): the projector onto the span of the first n_controlled modes."""
+    q = modal_projection(modal_basis, n_controlled)
+    return q @ q.T
+
+
+def modal_projection(modal_basis: np.ndarray, n_controlled: int) -> np.ndarray:
+    """Q (n_act, m), orthonormal columns spanning the first n_controlled modes (m: their rank), so
+    that the modal filter M M^+ = Q Q^T (float64; a reduced QR, the columns' rank from R's diagonal)."""
     M = np.asarray(modal_basis, dtype=float)[:, :n_controlled]
-    return M @ np.linalg.pinv(M)
+    q, r = np.linalg.qr(M, mode="reduced")
+    d = np.abs(np.diag(r))
+    keep = d > (d.max() if d.size else 0.0) * max(M.shape) * np.finfo(float).eps
+    if keep.all():
+        return q
+    return np.linalg.svd(M, full_matrices=False)[0][:, : int(keep.sum())]  # rank-deficient: exact span
+
+
+def check_orthonormal(q: np.ndarray | torch.Tensor, tol: float = 1e-3) -> None:
+    """Raise ValueError unless q's columns are orthonormal: Q^T Q x = x and |Q x| = |x| for a random x
+    (O(n_act m): cheap enough for weights off the network at any DM size)."""
+    q = torch.tensor(np.asarray(q, dtype=np.float64))  # a copy: arrays off the wire are read-only
+    x = torch.randn(q.shape[1], dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    qx = q @ x
+    err = max(float((q.T @ qx - x).abs().max()), abs(float(qx.norm()) - float(x.norm())) / float(x.norm()))
+    if not err < tol:  # NaN fails too
+        raise ValueError(f"modal_q's columns are not orthonormal (error {err:.3g} > {tol})")
 
 
 def make_arch(mask: np.ndarray, history: int, filters: int, action_clip: float) -> dict[str, Any]:
@@ -62,21 +87,22 @@ def _conv_stack(c_in: int, filters: int) -> nn.Sequential:
 class Policy(nn.Module):
     """pi_theta: normalised state (B, 2k, n, n) -> normalised action (B, n_act) in the controlled modes."""
 
-    def __init__(self, arch: dict[str, Any], modal_filter: np.ndarray | torch.Tensor):
+    def __init__(self, arch: dict[str, Any], modal_q: np.ndarray | torch.Tensor):
+        """modal_q: Q (n_act, m) of `modal_projection` (the modal filter is Q Q^T)."""
         super().__init__()
         self.arch = dict(arch)
         k, f = arch["history"], arch["filters"]
         self.net = _conv_stack(2 * k, f)
         self.a_max = float(arch["action_clip"])
         self.register_buffer("index", torch.as_tensor(arch["mask_index"], dtype=torch.long))
-        self.register_buffer("modal_filter_t", torch.tensor(np.asarray(modal_filter, dtype=np.float32)).T.contiguous())
+        self.register_buffer("modal_q", torch.tensor(np.asarray(modal_q, dtype=np.float32)).contiguous())
         self.register_buffer("obs_scale", torch.ones(()))
         self.register_buffer("act_scale", torch.ones(()))
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         y = self.net(state).flatten(1)[:, self.index]
         y = self.a_max * torch.tanh(y / self.a_max)
-        return y @ self.modal_filter_t
+        return (y @ self.modal_q) @ self.modal_q.T  # y F, F = Q Q^T symmetric
 
 
 class Dynamics(nn.Module):
@@ -110,9 +136,11 @@ def policy_tensors(policy: Policy) -> dict[str, np.ndarray]:
 def load_policy(arch: dict[str, Any], tensors: dict[str, np.ndarray]) -> Policy:
     """Build a policy from an architecture config and named arrays (raises ValueError on a mismatch)."""
     n_act = arch["n_act"]
-    if "modal_filter_t" not in tensors or tuple(tensors["modal_filter_t"].shape) != (n_act, n_act):
-        raise ValueError("policy weights lack a (n_act, n_act) modal filter")
-    policy = Policy(arch, np.asarray(tensors["modal_filter_t"]).T)
+    q = tensors.get("modal_q")
+    if q is None or np.ndim(q) != 2 or np.shape(q)[0] != n_act or not 1 <= np.shape(q)[1] <= n_act:
+        raise ValueError("policy weights lack a (n_act, m) modal_q, m <= n_act")
+    check_orthonormal(q)
+    policy = Policy(arch, np.asarray(q))
     state = {k: torch.as_tensor(np.array(v)) for k, v in tensors.items()}
     state["index"] = policy.index
     try:

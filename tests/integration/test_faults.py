@@ -17,7 +17,7 @@ from po4ao.common import config
 from po4ao.common.geometry import DMGeometry
 from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.messages import Cmd, Obs, PolicyWeights, ReplayChunk, decode, encode
-from po4ao.common.control.networks import Policy, make_arch, modal_filter, policy_tensors
+from po4ao.common.control.networks import Policy, make_arch, modal_projection, policy_tensors
 from po4ao.common.rerun_log import entity_rows
 from po4ao.common.transport.calibration_link import fetch_calibration
 from po4ao.common.transport.status_link import wait_status
@@ -312,7 +312,7 @@ def _runaway_policy(cfg, cal, gain: float = 0.5) -> dict:
     them back: leaky ReLU(x) - leaky ReLU(-x) = 1.01 x."""
     hp = cfg.po4ao
     arch = make_arch(cal.mask, hp.history, hp.filters, hp.action_clip)
-    policy = Policy(arch, modal_filter(cal.modal_basis, cal.n_controlled))
+    policy = Policy(arch, modal_projection(cal.modal_basis, cal.n_controlled))
     t = policy_tensors(policy)
     for name in t:
         if name.startswith("net."):

@@ -13,7 +13,7 @@ import torch
 from po4ao.actor.episodes import EpisodeRunner
 from po4ao.actor.runner import IntegratorRunner
 from po4ao.common import config
-from po4ao.common.control.networks import Policy, make_arch, modal_filter, policy_tensors
+from po4ao.common.control.networks import Policy, make_arch, modal_projection, policy_tensors
 from po4ao.common.transport import messages as m
 from po4ao.common.transport.messages import FLAG_HELD, FLAG_INTEGRATOR, FLAG_MISSING, FLAG_POLICY, FLAG_SAFE
 from po4ao.learner.replay import state_from_rows
@@ -38,7 +38,7 @@ def _cfg(**po4ao) -> config.Config:
 
 def _policy(arch: dict, seed: int = 1) -> Policy:
     torch.manual_seed(seed)
-    pol = Policy(arch, modal_filter(BASIS, N_ACT - 3))
+    pol = Policy(arch, modal_projection(BASIS, N_ACT - 3))
     with torch.no_grad():
         pol.net[0].bias.normal_(0.0, 0.1)
         pol.net[2].bias.normal_(0.0, 0.1)

@@ -17,7 +17,7 @@ from po4ao.actor.episodes import EpisodeRunner
 from po4ao.actor.fastpolicy import FastPolicy
 from po4ao.common import config
 from po4ao.common.geometry import DMGeometry
-from po4ao.common.control.networks import Policy, make_arch, modal_filter, policy_tensors
+from po4ao.common.control.networks import Policy, make_arch, modal_projection, policy_tensors
 from po4ao.common.transport import messages as m
 
 TOL = 1e-5
@@ -32,7 +32,7 @@ def _policy(arch: dict, n_controlled: int, seed: int, harsh: bool = False) -> Po
     n_act = arch["n_act"]
     q, _ = np.linalg.qr(rng.standard_normal((n_act, n_act)))
     torch.manual_seed(seed)
-    pol = Policy(arch, modal_filter(q, n_controlled))
+    pol = Policy(arch, modal_projection(q, n_controlled))
     with torch.no_grad():  # random weights, biases large enough to exercise both slopes of the leaky ReLU
         for p in pol.net.parameters():
             p.mul_(float(rng.uniform(0.5, 2.0)) if harsh else 1.0)
@@ -186,7 +186,7 @@ def test_with_large_weights_the_fast_path_is_as_close_to_float64_as_the_referenc
     arch = make_arch(mask, k, f, 0.08)
     n_act = arch["n_act"]
     pol = _policy(arch, 209, seed=1, harsh=True)
-    exact = Policy(arch, np.asarray(pol.modal_filter_t).T).double()
+    exact = Policy(arch, np.asarray(pol.modal_q)).double()
     exact.load_state_dict(pol.state_dict())
     fast, ref = PO4AOController(arch), PO4AOController(arch, fast=False)
     tensors = policy_tensors(pol)

@@ -9,7 +9,7 @@ import numpy as np
 
 from po4ao.actor.episodes import EpisodeRunner
 from po4ao.common import config
-from po4ao.common.control.networks import Policy, make_arch, modal_filter, policy_tensors
+from po4ao.common.control.networks import Policy, make_arch, modal_projection, policy_tensors
 from po4ao.common.transport import messages as m
 
 N = 5
@@ -43,7 +43,7 @@ def test_a_step_change_of_seeing_does_not_trip_a_sound_policy_and_a_runaway_does
     assert 3 * 3 > hp.guard_factor > 3  # one step stays below the factor, the two together do not
     runner = EpisodeRunner(cfg, MASK, np.eye(N_ACT), N_ACT)
     arch = make_arch(MASK, hp.history, hp.filters, hp.action_clip)
-    tensors = policy_tensors(Policy(arch, modal_filter(np.eye(N_ACT), N_ACT)))  # sound: small actions, whatever o
+    tensors = policy_tensors(Policy(arch, modal_projection(np.eye(N_ACT), N_ACT)))  # sound: small actions, whatever o
     plant = _Plant()
     sigma0 = 0.01
     controllers = []

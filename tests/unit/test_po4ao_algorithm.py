@@ -11,7 +11,7 @@ from po4ao.common import config
 from po4ao.common.transport import messages as m
 from po4ao.common.transport.fakebus import FakeBus, FakeNetwork
 from po4ao.common.transport.keys import Keys
-from po4ao.common.control.networks import Policy, make_arch, modal_filter
+from po4ao.common.control.networks import Policy, load_policy, make_arch, modal_filter, modal_projection, policy_tensors
 from po4ao.learner.replay import Replay
 from po4ao.learner.training import Trainer
 
@@ -32,10 +32,24 @@ def test_modal_filter_is_a_projector_onto_the_controlled_modes():
     np.testing.assert_allclose(F @ F, F, atol=1e-10)
     np.testing.assert_allclose(F @ M, M, atol=1e-10)
     np.testing.assert_allclose(F @ B[:, 18:], 0.0, atol=1e-10)
+    # its thin factor: orthonormal columns, Q Q^T = F, of the modes' rank (a repeated mode adds none)
+    Q = modal_projection(B, 18)
+    np.testing.assert_allclose(Q.T @ Q, np.eye(18), atol=1e-10)
+    np.testing.assert_allclose(Q @ Q.T, F, atol=1e-10)
+    assert modal_projection(np.concatenate([B[:, :5], B[:, :1]], axis=1), 6).shape == (B.shape[0], 5)
     # the policy's output lies in that span whatever its weights
-    pol = Policy(make_arch(MASK, 4, 8, 3.0), F)
+    pol = Policy(make_arch(MASK, 4, 8, 3.0), Q)
     a = pol(torch.randn(7, 8, N, N)).detach().numpy().astype(float)
     np.testing.assert_allclose(a @ F.T, a, atol=1e-5)
+
+
+def test_weights_with_a_modal_factor_that_is_not_orthonormal_are_refused():
+    arch = make_arch(MASK, 4, 8, 3.0)
+    tensors = policy_tensors(Policy(arch, modal_projection(_basis(18), 18)))
+    assert load_policy(arch, tensors) is not None
+    for bad in (2.0 * tensors["modal_q"], np.full_like(tensors["modal_q"], np.nan), tensors["modal_q"][:5]):
+        with pytest.raises(ValueError, match="modal_q"):
+            load_policy(arch, {**tensors, "modal_q": bad})
 
 
 def test_replay_windows_never_cross_episode_boundaries_and_respect_the_warmup_share():

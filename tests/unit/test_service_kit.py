@@ -370,7 +370,7 @@ def test_every_obs_of_a_burst_is_answered_or_counted_skipped_even_when_the_ring_
 
 def test_actor_po4ao_swaps_weights_at_episode_boundaries_and_ships_replay():
     from po4ao.actor.service import ActorService
-    from po4ao.common.control.networks import Policy, make_arch, modal_filter, policy_tensors
+    from po4ao.common.control.networks import Policy, make_arch, modal_projection, policy_tensors
 
     net = FakeNetwork()
     cal = _calibration()
@@ -383,7 +383,7 @@ def test_actor_po4ao_swaps_weights_at_episode_boundaries_and_ships_replay():
     replay = learner.subscribe(k.replay, kind="fifo")
     policy_pub = learner.publisher(k.policy, kind="reliable")
     arch = make_arch(cal.mask, hp.history, hp.filters, hp.action_clip)
-    policy = Policy(arch, modal_filter(cal.modal_basis, cal.n_controlled))
+    policy = Policy(arch, modal_projection(cal.modal_basis, cal.n_controlled))
     tensors = {name: np.zeros_like(t) if name.startswith("net.") else t for name, t in policy_tensors(policy).items()}
 
     def weights(version: int, arch_: dict = arch) -> bytes:
@@ -430,7 +430,7 @@ def test_an_actor_that_starts_while_a_policy_exists_resumes_on_it():
     after the one the policy was trained on, the integrator until the history is full (k + 1
     frames), then the policy; the first command starts from the DM's command."""
     from po4ao.actor.service import ActorService
-    from po4ao.common.control.networks import Policy, make_arch, modal_filter, policy_tensors
+    from po4ao.common.control.networks import Policy, make_arch, modal_projection, policy_tensors
     from po4ao.common.transport.policy_link import PolicyPublisher
 
     net = FakeNetwork()
@@ -441,7 +441,7 @@ def test_an_actor_that_starts_while_a_policy_exists_resumes_on_it():
     hp = cfg.po4ao
     k = Keys(LOOP)
     arch = make_arch(cal.mask, hp.history, hp.filters, hp.action_clip)
-    policy = Policy(arch, modal_filter(cal.modal_basis, cal.n_controlled))
+    policy = Policy(arch, modal_projection(cal.modal_basis, cal.n_controlled))
     with FakeBus(net, role="learner", cfg=BusConfig(loop=LOOP)) as learner:
         replay = learner.subscribe(k.replay, kind="fifo")
         PolicyPublisher(learner, k).start().publish(5, arch, policy_tensors(policy), trained_on_episode=30)
@@ -552,7 +552,7 @@ def test_the_learners_recovery_and_version_numbering_keep_working_when_the_actor
     (the gap from seq 3, the trailing loss from the actor's ReplayHead) and, restarted without a
     checkpoint, numbers its first version after the one the actor holds (its PolicyClient's answer)."""
     from po4ao.actor.service import ActorService
-    from po4ao.common.control.networks import Policy, make_arch, modal_filter, policy_tensors
+    from po4ao.common.control.networks import Policy, make_arch, modal_projection, policy_tensors
 
     net = FakeNetwork()
     cal = _calibration()
@@ -562,7 +562,7 @@ def test_the_learners_recovery_and_version_numbering_keep_working_when_the_actor
     cfg = _cfg()
     hp = cfg.po4ao
     arch = make_arch(cal.mask, hp.history, hp.filters, hp.action_clip)
-    policy = Policy(arch, modal_filter(cal.modal_basis, cal.n_controlled))
+    policy = Policy(arch, modal_projection(cal.modal_basis, cal.n_controlled))
     weights = arch, {name: np.zeros_like(t) if name.startswith("net.") else t for name, t in policy_tensors(policy).items()}
     blocked = {"status": 0, "replay": []}
     lose = {2, 5}
