@@ -6,10 +6,12 @@ command as sent (`correct_action`). The
 integrator is the plant's law (po4ao.common.control.integrator); PO4AO keeps history ring buffers on the DM
 grid and runs the policy with one torch thread, in inference mode, on preallocated tensors.
 
-PO4AOController has two paths computing the same function: the fast one (default,
-`po4ao.actor.fastpolicy`: im2col'd history rings, the first layer's history part computed between
-frames by `prepare_next()`, GEMMs on preallocated buffers) and the reference one (`fast=False`: the
-whole state shifted every frame and `Policy.forward` on it), kept for tests and as a fallback.
+PO4AOController has three paths computing the same function (po4ao.actor.inference chooses):
+the compiled one (`po4ao.actor.compiled`: the C++ kernel, one call on the critical path, o_t in ->
+v_t out, and one between frames), the Python fast one (`po4ao.actor.fastpolicy`: im2col'd history
+rings, the first layer's history part computed between frames by `prepare_next()`, GEMMs on
+preallocated buffers; the fallback where the kernel is not built) and the reference one
+(`fast=False`: the whole state shifted every frame and `Policy.forward` on it), kept for tests.
 """
 
 from __future__ import annotations
@@ -22,7 +24,10 @@ import torch
 from po4ao.common.control.integrator import integrator_action
 from po4ao.common.control.networks import Policy, load_policy, same_architecture
 
-from .fastpolicy import FastPolicy, PackedPolicy
+from .compiled import CompiledPolicy
+from .cuda_graph import CudaGraphPolicy
+from .fastpolicy import FastPolicy, PackedPolicy, modal_filter_thin
+from .inference import InferencePath, choose
 
 
 class IntegratorController:
@@ -47,8 +52,14 @@ class PO4AOController:
 
     name = "po4ao"
 
-    def __init__(self, arch: dict[str, Any], fast: bool = True, winograd: bool = False):
+    def __init__(self, arch: dict[str, Any], fast: bool = True, winograd: bool = False,
+                 path: InferencePath | None = None):
+        """path: the inference path (default: compiled where built, fp32; the actor's --precision auto
+        picks bf16 where native); fast=False or path.kind == "reference": the reference path."""
         self.arch = dict(arch)
+        self.path = path or choose("python" if winograd else "auto", "fp32")
+        if self.path.kind == "reference":
+            fast = False
         self.k = arch["history"]
         n = arch["n_across"]
         self.index = torch.as_tensor(arch["mask_index"], dtype=torch.long)
@@ -58,13 +69,37 @@ class PO4AOController:
         """The policy's PolicyWeights.trained_on_episode (-1: none or unknown) [-]."""
         self.fast = bool(fast)
         self.winograd = bool(winograd)
-        # fast path: im2col'd history rings + split inference (po4ao.actor.fastpolicy)
-        self._fast: FastPolicy | None = FastPolicy(arch, winograd=winograd) if self.fast else None
+        # fast path: im2col'd history rings + split inference (compiled, or po4ao.actor.fastpolicy)
+        self._fast: FastPolicy | CompiledPolicy | CudaGraphPolicy | None = self._make_fast() if self.fast else None
         # reference path: the state as one (1, 2k, n, n) tensor, shifted every frame
         self._state = torch.zeros(1, 2 * self.k, n, n)  # raw units; scaled at inference
         self._flat = self._state.view(1, 2 * self.k, n * n)
         self._scaled = torch.zeros_like(self._state)
         self._obs = torch.zeros(arch["n_act"])
+
+    def _make_fast(self) -> FastPolicy | CompiledPolicy | CudaGraphPolicy:
+        if self.path.kind == "compiled":
+            return CompiledPolicy(self.arch, bf16=self.path.precision == "bf16")
+        if self.path.kind == "cuda":
+            return CudaGraphPolicy(self.arch, device="cuda")
+        return FastPolicy(self.arch, winograd=self.winograd)
+
+    @property
+    def fused(self) -> bool:
+        """Whether `step_command` serves a frame in one call (the compiled and the CUDA paths)."""
+        return isinstance(self._fast, (CompiledPolicy, CudaGraphPolicy))
+
+    def describe(self, n_modes: int | None = None) -> str:
+        """The path that runs, e.g. "compiled C++ (fp32, no native bf16 on this CPU), modal filter
+        dense 241x241" (the filter's form from the installed policy, else from n_modes)."""
+        if not self.fast:
+            return InferencePath("reference", "fp32", "asked for").describe()
+        p = self._fast.packed if self._fast is not None else None
+        n_act = int(self.arch["n_act"])
+        modal = p.modal if p is not None else "" if n_modes is None else (
+            f"modal filter thin {n_act}x{n_modes} + {n_modes}x{n_act}" if modal_filter_thin(n_act, n_modes)
+            else f"modal filter dense {n_act}x{n_act}")
+        return self.path.describe(modal)
 
     def prepare(self, arch: dict[str, Any], tensors: dict[str, np.ndarray]) -> Policy | None:
         """Build a policy from weights (milliseconds: off the per-frame path); None if of another architecture."""
@@ -101,7 +136,7 @@ class PO4AOController:
         if fast == self.fast:
             return
         if fast:
-            self._fast = FastPolicy(self.arch, winograd=self.winograd)
+            self._fast = self._make_fast()
             self._fast.load_history(self._state)
             if self.policy is not None:
                 self._fast.set_policy(getattr(self.policy, "fast_pack", None) or PackedPolicy(self.policy))
@@ -163,6 +198,20 @@ class PO4AOController:
             with torch.inference_mode():
                 return self._fast.act().astype(float)
         return self.reference_step()
+
+    def step_command(self, obs: np.ndarray, c_prev: np.ndarray, leak: float, v_out: np.ndarray,
+                     expected: np.ndarray) -> bool:
+        """The compiled path's whole frame in one call (`fused` only; do not push_obs first): o_t
+        into the history, v_t = clip(leak c_(t-1) + a_t, -1, 1) into v_out, the DM's action
+        v_t - leak c_(t-1) into `expected` and the history. False if a_t is not finite (then only
+        o_t went in). a_t: `last_action()` [command units, float32 (n_act,) each]."""
+        assert self.policy is not None and self.fused
+        return self._fast.step(obs, c_prev, leak, v_out, expected)
+
+    def last_action(self) -> np.ndarray:
+        """a_t of the last step_command (an internal buffer) [command units]."""
+        assert self.fused
+        return self._fast.last_action()
 
     def reference_step(self) -> np.ndarray:
         """The reference path: Policy.forward on the whole scaled state [command units]."""

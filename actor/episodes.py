@@ -46,6 +46,7 @@ from po4ao.common.control.networks import make_arch, modal_projection, same_arch
 from po4ao.common.transport.messages import FLAG_INTEGRATOR, FLAG_MISSING, FLAG_POLICY, Obs, ReplayChunk
 
 from .controllers import IntegratorController, PO4AOController
+from .inference import InferencePath
 from .rows import DMFollower, dm_action
 
 log = logging.getLogger("po4ao.actor")
@@ -61,7 +62,8 @@ the policy was fed at a frame it answered, newest first, raw units (tests and di
 class EpisodeRunner:
     """PO4AO's runner (a `po4ao.actor.runner.Runner`): warm-up, policy, guard, one ReplayChunk per episode."""
 
-    def __init__(self, cfg: Config, mask: np.ndarray, modal_basis: np.ndarray, n_controlled: int, fast: bool = True):
+    def __init__(self, cfg: Config, mask: np.ndarray, modal_basis: np.ndarray, n_controlled: int, fast: bool = True,
+                 path: InferencePath | None = None):
         hp = cfg.po4ao
         self.hp = hp
         self.leak = cfg.control.leak
@@ -70,7 +72,7 @@ class EpisodeRunner:
         self.arch = make_arch(mask, hp.history, hp.filters, hp.action_clip)
         self.modal_q = modal_projection(modal_basis, n_controlled)  # the modal filter is Q Q^T
         self.integrator = IntegratorController(cfg.control.gain)
-        self.po4ao = PO4AOController(self.arch, fast=fast)
+        self.po4ao = PO4AOController(self.arch, fast=fast, path=path)
         self.rng = np.random.default_rng(hp.seed + 1)
         self.dm = DMFollower(n_act, self.leak)
         T = self.T = hp.episode_frames
@@ -178,9 +180,9 @@ class EpisodeRunner:
         self._use_policy = self.phase == "policy" and self.po4ao.policy is not None and not self._suspended()
 
     # -- the hot path --------------------------------------------------------------------------------
-    def _arrive(self, obs: Obs) -> None:
+    def _arrive(self, obs: Obs, push: bool = True) -> None:
         """Obs t, answered or not: row t-1 final (the DM's action and flag), the episode boundary,
-        row t and o_t into the history."""
+        row t and (push) o_t into the history."""
         dm = self.dm
         missed = dm.arrive(obs)
         if self._n:  # the open episode's last row is now final
@@ -207,28 +209,38 @@ class EpisodeRunner:
         self._flags[i] = FLAG_MISSING  # until the next Obs says what the DM did
         self._got[i] = True
         self._n = i + 1
-        self.po4ao.push_obs(self._obs[i])
+        if push:
+            self.po4ao.push_obs(self._obs[i])
 
     def step(self, obs: Obs) -> np.ndarray:
-        """Obs t -> v_t (full DM command); may close an episode."""
-        self._arrive(obs)
+        """Obs t -> v_t (full DM command, a new array; float32 on the compiled path); may close an episode."""
+        fused = self.po4ao.fused and self.state_hook is None  # the hook reads the history before a_t goes in
+        self._arrive(obs, push=not fused)
         o = self._obs[self._n - 1]
         answer = FLAG_INTEGRATOR
-        if self._use_policy and not self._guarded:
-            if self.dm.run > self.k:
-                a = self.po4ao.step(o)
-                answer = FLAG_POLICY
-                if not np.all(np.isfinite(a)):  # broken weights: the integrator takes this frame and the episode
-                    self._trip_guard("the policy's output is not finite")
-                    a, answer = self.integrator.step(o), FLAG_INTEGRATOR
-                else:
-                    if self.state_hook is not None:
-                        self._feed_hook(obs.frame, a)
-                    if self.reference_power is not None:
-                        self._guard(o)
+        policy_answers = self._use_policy and not self._guarded and self.dm.run > self.k
+        if fused:
+            if policy_answers:  # the compiled path: o_t in -> v_t out (and the DM's action into the history)
+                if self.po4ao.step_command(o, self.dm.command, self.leak, self._v32, self._expected):
+                    return self._answered_by_policy(obs, o)
+                self._trip_guard("the policy's output is not finite")
+                policy_answers = False
             else:
-                self.history_refill_frames += 1
-                a = self.integrator.step(o)
+                self.po4ao.push_obs(o)
+        if policy_answers:
+            a = self.po4ao.step(o)
+            answer = FLAG_POLICY
+            if not np.all(np.isfinite(a)):  # broken weights: the integrator takes this frame and the episode
+                self._trip_guard("the policy's output is not finite")
+                a, answer = self.integrator.step(o), FLAG_INTEGRATOR
+            else:
+                if self.state_hook is not None:
+                    self._feed_hook(obs.frame, a)
+                if self.reference_power is not None:
+                    self._guard(o)
+        elif self._use_policy and not self._guarded:
+            self.history_refill_frames += 1
+            a = self.integrator.step(o)
         else:
             a = self.integrator.step(o)
             if self._sigma > 0:
@@ -245,6 +257,15 @@ class EpisodeRunner:
         else:
             self.answered_by, self.answered_version = self.integrator.name, 0
         return v
+
+    def _answered_by_policy(self, obs: Obs, o: np.ndarray) -> np.ndarray:
+        """The tail of a frame the compiled path answered (v_t and the history done in the kernel)."""
+        if self.reference_power is not None:
+            self._guard(o)
+        self._expected_in = True
+        self.dm.answered(FLAG_POLICY)
+        self.answered_by, self.answered_version = self.po4ao.name, self.po4ao.version
+        return self._v32.copy()  # callers may keep it: a new (n_act,) float32 array, as the other paths give
 
     def observe(self, obs: Obs) -> None:
         """Obs t received but not answered (a newer one was waiting): into the history, no command."""

@@ -1,5 +1,8 @@
 """The policy's per-frame inference, split around the critical path (the same function as `Policy`).
 
+This is the Python fast path (torch ops on preallocated tensors), the fallback where the compiled
+kernel is not built; po4ao.actor.compiled runs the same split in C++ (one call per frame, no im2col).
+
 State for frame t (2k channels on the n x n DM grid, raw units; the policy scales them by
 1/obs_scale and 1/act_scale):  [o_t, o_(t-1), ..., o_(t-k+1), a_(t-1), ..., a_(t-k)].
 
@@ -46,6 +49,46 @@ OFFSETS = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
 """The 3x3 kernel's taps in PyTorch's weight order (ky, kx), as grid offsets."""
 
 
+def gather_tables(n: int, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The index tables of the im2col'd layout on an n x n grid with valid cells `index` (n_act):
+
+    - src (9 n^2,): for tap e and cell p, the actuator at p + offset_e (n_act, the zero slot, where
+      that is outside the grid or the pupil): an (n_act + 1)-vector gathered by it is the frame's
+      3x3 neighbourhoods;
+    - idx3 (10 n_act,): layer 3 at the valid actuators, output[j] = sum_e Y9[e, cell(j) + offset_e]
+      over a (9 n^2 + 2)-vector Y9 whose slot 9 n^2 is a zero and 9 n^2 + 1 the bias (the tenth row).
+    """
+    index = np.asarray(index, dtype=np.int64)
+    n_act, P = len(index), n * n
+    act_of = np.full(P, n_act, np.int64)  # grid cell -> actuator (n_act: the zero slot)
+    act_of[index] = np.arange(n_act)
+    src = np.full((9, P), n_act, np.int64)
+    idx3 = np.full((10, n_act), 9 * P, np.int64)
+    yy, xx = np.divmod(np.arange(P), n)
+    yj, xj = np.divmod(index, n)
+    for e, (dy, dx) in enumerate(OFFSETS):
+        y, x = yy + dy, xx + dx
+        ok = (y >= 0) & (y < n) & (x >= 0) & (x < n)
+        src[e, ok] = act_of[(y * n + x)[ok]]
+        y, x = yj + dy, xj + dx
+        ok = (y >= 0) & (y < n) & (x >= 0) & (x < n)
+        idx3[e, ok] = e * P + (y * n + x)[ok]
+    idx3[9] = 9 * P + 1  # the bias slot
+    return src.reshape(-1), idx3.reshape(-1)
+
+DENSE_FILTER_MAX_BYTES = 256 << 20
+"""The largest dense (n_act x n_act) float32 modal filter the actor builds; above it, Q (Q^T y) [bytes]."""
+
+
+def modal_filter_thin(n_act: int, m: int) -> bool:
+    """Whether to apply the modal filter as two thin products Q (Q^T y) (2 n_act m multiply-adds)
+    rather than one dense (n_act x n_act) product: where that is fewer operations (2m < n_act), or
+    where the dense matrix would not fit (`DENSE_FILTER_MAX_BYTES`). This path's rule; the compiled
+    kernel, which streams only the dense matrix's triangle, makes its own choice
+    (po4ao.actor.compiled.modal_filter_thin_compiled)."""
+    return 2 * m < n_act or 4 * n_act * n_act > DENSE_FILTER_MAX_BYTES
+
+
 class PackedPolicy:
     """A Policy's weights in FastPolicy's layout (built off the per-frame path, in milliseconds)."""
 
@@ -70,8 +113,18 @@ class PackedPolicy:
             self.w3 = (w3.permute(1, 2, 0).reshape(9, f) / a_max).contiguous()  # row = tap (ky, kx)
             self.b3 = float(c3.bias.detach()[0]) / a_max
             q = policy.modal_q.detach().to(torch.float64)
-            out = (q @ q.T) * (a_max * float(policy.act_scale))  # the modal filter (symmetric)
-            self.out_mv = out.to(torch.float32).contiguous()  # a = out_mv @ tanh(.) as a matrix-vector product
+            n_act, m = q.shape
+            scale = a_max * float(policy.act_scale)
+            self.thin = modal_filter_thin(n_act, m)
+            """Whether the modal filter is applied as Q (Q^T y) (else one dense product)."""
+            self.q = q.to(torch.float32).contiguous()  # (n_act, m)
+            self.qt = self.q.T.contiguous()
+            self.q_scaled = (q * scale).to(torch.float32).contiguous()
+            # the dense filter (symmetric), a = out_mv @ tanh(.); None where thin
+            self.out_mv = None if self.thin else ((q @ q.T) * scale).to(torch.float32).contiguous()
+            self.modal = (f"modal filter thin {n_act}x{m} + {m}x{n_act}" if self.thin
+                          else f"modal filter dense {n_act}x{n_act}")
+            """How the modal filter is applied, for the actor's log."""
         self.arch = dict(arch)
 
 
@@ -92,25 +145,9 @@ class FastPolicy:
         index = np.asarray(arch["mask_index"], dtype=np.int64)
         P = n * n
         self._P = P
-        # grid cell -> actuator (n_act: the zero slot)
-        act_of = np.full(P, n_act, np.int64)
-        act_of[index] = np.arange(n_act)
-        src = np.full((9, P), n_act, np.int64)
-        yy, xx = np.divmod(np.arange(P), n)
-        for e, (dy, dx) in enumerate(OFFSETS):
-            y, x = yy + dy, xx + dx
-            ok = (y >= 0) & (y < n) & (x >= 0) & (x < n)
-            src[e, ok] = act_of[(y * n + x)[ok]]
-        self._src = torch.from_numpy(src.reshape(-1))
-        # layer 3 at the valid actuators: output[j] = sum_e Y9[e, cell(j) + offset_e] (+ b3 as a tenth row)
-        idx3 = np.full((10, n_act), 9 * P, np.int64)  # 9P: a zero
-        yj, xj = np.divmod(index, n)
-        for e, (dy, dx) in enumerate(OFFSETS):
-            y, x = yj + dy, xj + dx
-            ok = (y >= 0) & (y < n) & (x >= 0) & (x < n)
-            idx3[e, ok] = e * P + (y * n + x)[ok]
-        idx3[9] = 9 * P + 1  # the bias slot
-        self._idx3 = torch.from_numpy(idx3.reshape(-1))
+        src, idx3 = gather_tables(n, index)
+        self._src = torch.from_numpy(src)
+        self._idx3 = torch.from_numpy(idx3)
 
         # history rings: slot-major im2col'd frames, raw units; newest at the head, recency grows with the slot
         self._ring_obs = torch.zeros(k, 9, P)
@@ -145,6 +182,7 @@ class FastPolicy:
         self._y = torch.zeros(n_act)
         self._a = torch.zeros(n_act)
         self._a_np = self._a.numpy()
+        self._u = torch.zeros(n_act)  # Q^T y (its first m entries) where the modal filter is thin
 
         self.packed: PackedPolicy | None = None
         self._generation = 0
@@ -280,5 +318,9 @@ class FastPolicy:
         torch.index_select(self._y9, 0, self._idx3, out=self._g3_flat)
         torch.sum(self._g3, 0, out=self._y)
         self._y.tanh_()
-        torch.mv(p.out_mv, self._y, out=self._a)
+        if p.thin:
+            torch.mv(p.qt, self._y, out=self._u[: p.qt.shape[0]])
+            torch.mv(p.q_scaled, self._u[: p.qt.shape[0]], out=self._a)
+        else:
+            torch.mv(p.out_mv, self._y, out=self._a)
         return self._a_np

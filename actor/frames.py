@@ -6,6 +6,10 @@ Every Obs is validated (schema, version, loop, actuator count, dtype, finite val
 one is counted by reason and logged (sparsely) and never reaches the controller; duplicate or
 out-of-order frames of the plant's session are skipped and counted, however far back. Obs from
 another plant session than the last one mean the plant restarted: the actor follows the new one.
+
+Per frame nothing is allocated but small objects: the gate reads each Obs into buffers it owns
+(`frame_codec.FrameReader`: the Obs it returns is overwritten by the next one, and the runner copies
+what it keeps), and each Cmd is written into a preallocated payload (`frame_codec.CmdWriter`).
 """
 
 from __future__ import annotations
@@ -18,7 +22,8 @@ import numpy as np
 
 from po4ao.common.service.counting import Counters, Rejections, rejections
 from po4ao.common.transport.keys import Keys
-from po4ao.common.transport.messages import Cmd, MessageError, Obs, decode, encode
+from po4ao.common.transport.frame_codec import CmdWriter, FrameReader
+from po4ao.common.transport.messages import MessageError, Obs
 
 log = logging.getLogger("po4ao.actor")
 
@@ -63,6 +68,7 @@ class ObsGate:
         self.plant: str | None = None
         """The plant session answered so far."""
         self.last_frame = -1
+        self._reader = FrameReader(Obs, loop=keys.loop_name, n_act=n_act)
 
     def on_plant_token(self, key: str, alive: bool) -> None:
         zid = self.keys.token_zid("plant", key)
@@ -79,9 +85,10 @@ class ObsGate:
         return self._token.wait(timeout_s)
 
     def accept(self, payload: bytes) -> Obs | None:
+        """The Obs in `payload` if it is to be answered (valid until the next call), else None (counted)."""
         c, loop_name = self.c, self.keys.loop_name
         try:
-            obs = decode(payload, Obs, loop=loop_name, n_act=self.n_act)
+            obs = self._reader.decode(payload)
         except MessageError as exc:
             c.rejected_obs.add(exc.reason, str(exc))
             return None
@@ -114,20 +121,20 @@ class CommandOut:
 
     def __init__(self, keys: Keys, session: str, n_act: int, counters: ActorCounters):
         self.loop, self.session, self.c = keys.loop_name, session, counters
+        self._writer = CmdWriter(loop=keys.loop_name, session=session, n_act=n_act)
         self._buf = np.zeros(n_act, np.float32)
         self._last_good = np.zeros(n_act, np.float32)
 
-    def encode(self, seq: int, frame: int, command: np.ndarray, policy_version: int, controller: str) -> bytes:
+    def encode(self, seq: int, frame: int, command: np.ndarray, policy_version: int, controller: str) -> bytearray:
+        """The Cmd's payload: the writer's buffer, valid until the next call (publish it first)."""
         np.copyto(self._buf, command, casting="same_kind")
         try:
-            payload = encode(Cmd(loop=self.loop, session=self.session, seq=seq, frame=frame, command=self._buf,
-                                 policy_version=policy_version, controller=controller))
+            payload = self._writer.encode(seq, frame, self._buf, policy_version, controller)
             self._last_good[:] = self._buf
             return payload
         except MessageError:
             self.c.nonfinite_cmds += 1
-            return encode(Cmd(loop=self.loop, session=self.session, seq=seq, frame=frame, command=self._last_good,
-                              policy_version=policy_version, controller=controller))
+            return self._writer.encode(seq, frame, self._last_good, policy_version, controller)
 
 
 __all__ = ["ActorCounters", "CommandOut", "ObsGate"]

@@ -139,14 +139,14 @@ class IntegratorRunner:
 
 
 def make_runner(controller: str, cfg: config_mod.Config, mask: np.ndarray, modal_basis: np.ndarray,
-                n_controlled: int) -> Runner:
-    """The runner for `--controller`."""
+                n_controlled: int, path: Any = None) -> Runner:
+    """The runner for `--controller` (path: po4ao's inference path, po4ao.actor.inference.choose())."""
     if controller == "integrator":
         return IntegratorRunner(cfg, int(np.count_nonzero(mask)))
     if controller == "po4ao":
         from .episodes import EpisodeRunner  # torch: only for the learned controller
 
-        return EpisodeRunner(cfg, mask, modal_basis, n_controlled)
+        return EpisodeRunner(cfg, mask, modal_basis, n_controlled, path=path)
     raise ValueError(f"unknown controller {controller!r}; expected one of {', '.join(CONTROLLERS)}")
 
 

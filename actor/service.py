@@ -13,7 +13,8 @@ runner computes the full DM command v_t from the DM's (`Runner.step`), and the `
 next observation, the episodes it closed (one `ReplayChunk` each, handed to the replay sender's
 thread) and the weights that came (decoded on the bus's thread, built on the policy link's
 builder thread, handed to the runner, which swaps them in only at an episode boundary, only if
-newer). At stop the open episode is closed and shipped, its last row MISSING. Status (~1 Hz)
+newer). With `spin_wait` (a core of its own) it then sleeps until shortly before the next Obs is
+due and polls for it from there, so that the step starts on an awake core. At stop the open episode is closed and shipped, its last row MISSING. Status (~1 Hz)
 comes from its own thread.
 """
 
@@ -22,6 +23,7 @@ from __future__ import annotations
 import functools
 import gc
 import logging
+import os
 import threading
 import time
 from typing import Any, Callable
@@ -52,6 +54,15 @@ STATUS_WINDOW = 5000
 """Frames the status latency percentiles are taken over (the newest) [frames]."""
 LATENCY_RING = 1 << 16
 """Frames the latency rings keep (the summary's percentiles are over these) [frames]."""
+SPIN_LEAD_NS = 300_000
+"""With spin_wait, how long before the next Obs is due (a period after this one) the loop starts
+polling, at most [ns]. Polling the whole gap kept the core busy past the kernel's real-time share
+(sched_rt_runtime_us, 95 %): throttled, it took the plant's FIFO time with it (5 % dropped frames)."""
+SPIN_LEAD_MAX_FRACTION = 0.15
+"""... and at most this share of the period, so that at any loop rate polling plus the step stay
+well inside that real-time share [-]."""
+SPIN_PERIODS = 2
+"""With spin_wait, how long after a frame the loop polls for the next before it sleeps in `recv` [periods]."""
 WAIT_PLANT_TOKEN_S = 10.0
 """How long the actor waits for the plant's session token after its calibration came [s]."""
 
@@ -68,7 +79,14 @@ class ActorService:
         self.stop = stop or threading.Event()
         self.learning = opts.controller != "integrator"
         """po4ao: replay is shipped and weights are taken; the integrator does neither."""
-        self._make_runner = runner_factory or functools.partial(make_runner, opts.controller)
+        path = None
+        if self.learning and runner_factory is None:
+            from .inference import choose  # torch: only for the learned controller
+
+            path = choose(opts.inference, opts.precision, opts.device)
+        self._make_runner = runner_factory or functools.partial(make_runner, opts.controller, path=path)
+        self.inference_path = "none"
+        """The policy's inference path and why (the start-up log's "inference: ..." line)."""
         self.placement = placement or {}
         self.counters = ActorCounters()
         self.replay = ReplaySender(bus, keys, logger=log)
@@ -82,6 +100,11 @@ class ActorService:
         self.n_act = 0
         self.state = "starting"
         self._period_ns = 0
+        self.spin_wait, why = spin_wanted(opts.spin_wait, self.placement)
+        """The frame loop polls for the next Obs from SPIN_LEAD_NS before it is due to SPIN_PERIODS
+        periods after the last (`poll_for_obs`) instead of sleeping in `recv` until it comes: a core
+        woken by the Obs starts the step with cold caches and, on a VM, after the hypervisor's wake-up."""
+        log.info("between frames: %s (%s)", "polling for the next Obs" if self.spin_wait else "sleeping until it comes", why)
 
     # -- run --------------------------------------------------------------------------------------
     def run(self) -> dict[str, Any] | None:
@@ -118,6 +141,10 @@ class ActorService:
         self.commands = CommandOut(self.keys, self.bus.zid, self.n_act, self.counters)
         log.info("actor ready: loop %r, controller %s, %d actuators, %d controlled modes, %.0f Hz, delay %d frames",
                  self.keys.loop_name, self.opts.controller, self.n_act, cal.n_controlled, cal.loop_hz, cal.delay_frames)
+        po4ao = getattr(self.runner, "po4ao", None)
+        if po4ao is not None:
+            self.inference_path = po4ao.describe(int(np.shape(self.runner.modal_q)[1]))
+            log.info("inference: %s", self.inference_path)
 
     def _join_loop(self):
         """Start the links, then declare this session's actor token: the plant may start frame 0."""
@@ -166,14 +193,24 @@ class ActorService:
         offer, lat_add, step_add, clock = runner.offer_policy, self.latency.add, self.step_time.add, time.perf_counter_ns
         period_ns, limit, rr_on = self._period_ns, self.opts.frames, rr.enabled
         guard_events, in_loop, overwritten = runner.guard_events, runner.policy_version, obs_sub.dropped
+        spin, spin_from, spin_until = self.spin_wait, 0, 0
+        spin_lead_ns = min(SPIN_LEAD_NS, int(SPIN_LEAD_MAX_FRACTION * period_ns))
         gc.collect()
         gc.freeze()  # everything built so far is permanent: later collections skip it
         while not self.stop.is_set() and (limit is None or c.frames < limit):
-            sample = obs_sub.recv(timeout_s=0.25)
+            sample = None
+            if spin and not len(obs_sub):  # sleep until shortly before the next Obs is due, then poll
+                if (lead_ns := spin_from - clock()) > 0:
+                    sample = obs_sub.recv(timeout_s=lead_ns / 1e9)  # an early Obs still wakes it at once
+                if sample is None:
+                    poll_for_obs(obs_sub, spin_until, clock)
+            if sample is None:
+                sample = obs_sub.recv(timeout_s=0.25)
             if sample is None:
                 policy.deliver(offer)  # no frame in flight: a good moment to take weights in
                 continue
             t0 = clock()
+            spin_from, spin_until = t0 + period_ns - spin_lead_ns, t0 + SPIN_PERIODS * period_ns
             while (newer := obs_sub.try_recv()) is not None:  # behind (realtime): answer the newest frame only,
                 if (skipped := gate.accept(sample.payload)) is not None:  # the older ones enter the history first
                     runner.observe(skipped)
@@ -261,6 +298,8 @@ class ActorService:
             "n_act": self.n_act,
             "cpus": self.placement.get("cpus"),
             "realtime_priority": self.placement.get("realtime"),
+            "inference_path": self.inference_path,
+            "spin_wait": self.spin_wait,
         }
         out.update(self.status(last=None))
         return out
@@ -272,6 +311,26 @@ class ActorService:
 DESCRIPTION = ("The controller in the loop: takes the plant's observations, publishes DM commands (PO4AO after "
                "warm-up, or the plain integrator), ships replay to the learner and swaps in its policy weights at "
                "episode boundaries.")
+
+
+def poll_for_obs(obs_sub, until_ns: int, clock: Callable[[], int] = time.perf_counter_ns) -> bool:
+    """Poll `obs_sub` until a sample is buffered (True) or `clock()` passes `until_ns` [ns] (False),
+    yielding the core (and the GIL, for Zenoh's callback thread) between looks."""
+    yield_core = os.sched_yield
+    while not len(obs_sub):
+        if clock() >= until_ns:
+            return False
+        yield_core()
+    return True
+
+
+def spin_wanted(mode: str, placement: dict) -> tuple[bool, str]:
+    """Whether the frame loop polls for the next Obs (`ActorOptions.spin_wait`), and why (the log)."""
+    if mode != "auto":
+        return mode == "on", f"--spin-wait {mode}"
+    own_core = len(placement.get("cpus") or ()) == 1 and bool(placement.get("realtime"))
+    return own_core, ("a core of its own at SCHED_FIFO" if own_core else "not pinned to one core at SCHED_FIFO: "
+                      "polling would take the time of whatever shares the core")
 
 
 def _serve(inv: Invocation) -> dict[str, Any] | None:

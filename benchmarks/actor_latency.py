@@ -1,162 +1,85 @@
-"""PO4AO inference latency in the actor, naive vs optimised, on one pinned core, for history x filters on the 17x17 DM.
+"""PO4AO inference latency in the actor, per inference path and precision, on one pinned core.
 
-    .venv/bin/python benchmarks/actor_latency.py [--frames 3000] [--history 32 64] [--filters 32 64] [--cpu N] [--winograd]
+    .venv/bin/python benchmarks/actor_latency.py [--frames 2000] [--history 16 64] [--filters 32 64]
+        [--n-across 17] [--cpu N] [--json PATH]
 
-Random-weight policies built with `po4ao.common.control.networks` (no Trainer): timing does not depend on
-the weights' values. The DM is PAPYRUS's (17x17 grid, 241 actuators, 209 controlled modes; the
-modal basis is a random orthonormal one of the same size, which costs the same). Each figure is the
-distribution (p50 / p99 / max) over `--frames` frames after 300 warm-up frames; the naive and the
-optimised variants run interleaved, frame by frame, so that they share the machine's drifts:
+Random-weight policies (`po4ao.common.control.networks`; timing does not depend on the weights'
+values) on a circular pupil of `--n-across` actuators across (17: PAPYRUS, 241 actuators, 209
+modes; other sizes: the cells within n/2 + 0.1 pitches of the centre, 0.87 n_act modes), with a
+random orthonormal modal basis (QR of a random matrix; above 4000 actuators a random signed
+permutation, which is orthonormal too and costs the same in a dense product). Per configuration
+the paths run interleaved, frame by frame, so that they share the machine's drifts:
 
-- `forward`: naive = `Policy.forward` on a prepared state (torch, inference mode); optimised =
-  `FastPolicy.act()` (po4ao.actor.fastpolicy) with the history part prepared between frames: the
-  critical path from a pushed o_t to a_t;
-- `prepare_next`: the optimised path's between-frames work (the first layer's history part), off
-  the critical path;
-- `runner`: EpisodeRunner.step(Obs_t) in the policy phase, o_t -> v_t: history push, policy, the
-  leaky command v_t = clip(leak v_(t-1) + a_t), the episode recording: the actor's whole compute
-  per frame (the service adds decode + encode + publish, ~50-100 us, see its status). Naive: the
-  controller's reference path (`set_fast(False)`); optimised: the fast path, with
-  `runner.prepare_next()` called after each step (untimed here: it is the `prepare_next` column).
-- `layer 2 GEMM`: the layer-2 product alone, (F x 9F) @ (9F x n^2) on preallocated tensors, timed
-  interleaved too, with its GFLOP/s: the floor of any exact float32 path on this core (layer 2 is
-  the one layer on the critical path that no between-frames work can shrink);
-- `--compile`: the naive forward pass also as TorchScript (traced, frozen) and through
-  `torch.compile` (inductor), timed interleaved with the others (compiling takes a minute);
-- `--winograd`: one more row per configuration with the optional NNPACK Winograd layer 2 (not the
-  same function to float32 rounding: ~1e-5 relative; off by default in the actor).
+- reference (`Policy.forward` on the whole state), python (`po4ao.actor.fastpolicy`), compiled
+  fp32 and, where the CPU has native bf16, compiled bf16 (`po4ao.actor.compiled`); all fed the
+  same o_t and the same applied actions, so `max_rel_err` is each path's output against the
+  reference's, max |a - a_ref| / max |a_ref| over the timed frames;
+- `act_us`: o_t pushed -> a_t; `prepare_next_us`: the between-frames history part;
+- `runner_step_us`: EpisodeRunner.step(Obs_t) in the policy phase (o_t -> v_t, the episode
+  recording; the compiled path's one call), with `runner.prepare_next()` between frames (untimed);
+- `layer2_us`: the layer-2 product alone in that path's precision, torch.mm (F x 9F) @ (9F x n^2)
+  on preallocated tensors (bf16 in, bf16 out for bf16), timed in the same frames;
+  `layer2_kernel_us` (compiled): the kernel's own layer-2 GEMMs alone on its buffers;
+  `act_stages_us` (compiled): act's stages (`profile_act()`: layer 1, layer 2, bias + ReLU, layer 3
+  + tanh, modal filter) p50, re-run right after the timed act, i.e. with its data in cache, and
+  `act_warm_us` their sum: act without the cache misses the other paths' work between frames causes.
+- at n_across >= 100 the reference and python paths are skipped (records say why).
 
-Pins itself to one core, asks for SCHED_FIFO where permitted, one torch thread (the actor's own
-settings, `po4ao.actor.placement.place_actor`). Prints a markdown table.
+Each figure is {"p50", "p99", "max"} [us] over `--frames` frames after 300 warm-up frames. Pins
+itself to one core, SCHED_FIFO where permitted, one torch thread (the actor's own settings). Prints
+a markdown table; `--json` writes {"cpu", "date", "torch", "records": [...]}.
 """
 
 from __future__ import annotations
 
 import os
 
-from machine import cpu_name  # noqa: F401 - first: sets one BLAS/numba thread before numpy loads
+from machine import cpu_name, cpu_record, dm_size  # noqa: F401 - first: sets one BLAS/numba thread before numpy loads
 
 import argparse  # noqa: E402
 import datetime  # noqa: E402
+import json  # noqa: E402
 import platform  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from po4ao.actor import kernels  # noqa: E402
+from po4ao.common.service.cpu import native_bf16  # noqa: E402
+from po4ao.actor.controllers import PO4AOController  # noqa: E402
 from po4ao.actor.episodes import EpisodeRunner  # noqa: E402
-from po4ao.common.transport.messages import Obs  # noqa: E402
-from po4ao.actor.fastpolicy import FastPolicy  # noqa: E402
+from po4ao.actor.inference import choose  # noqa: E402
 from po4ao.actor.placement import place_actor  # noqa: E402
-from po4ao.common.service.affinity import available_cpus  # noqa: E402
 from po4ao.common import config  # noqa: E402
-from po4ao.common.geometry import DMGeometry  # noqa: E402
 from po4ao.common.control.networks import Policy, make_arch, modal_projection, policy_tensors  # noqa: E402
+from po4ao.common.geometry import DMGeometry  # noqa: E402
+from po4ao.common.service.affinity import available_cpus  # noqa: E402
+from po4ao.common.transport.messages import Obs  # noqa: E402
 
-N_ACROSS, N_VALID, N_CONTROLLED = 17, 241, 209
 EPISODE = 100
 """Episode length [frames]: the runner's timings include its episode boundaries (record copies)."""
+WARMUP = 300
+"""Untimed frames before the timed ones."""
+SKIP_SLOW_AT = 100
+"""n_across from which the reference and python paths are not run (minutes per frame batch)."""
+QR_MAX_ACT = 4000
+"""Above this many actuators the modal basis is a random signed permutation (a QR would take minutes)."""
 
 
-def percentiles(ns: np.ndarray) -> tuple[float, float, float]:
-    us = ns / 1e3
-    return float(np.percentile(us, 50)), float(np.percentile(us, 99)), float(us.max())
+def orthonormal_basis(n_act: int, m: int, rng: np.random.Generator) -> np.ndarray:
+    """(n_act, m) with orthonormal columns."""
+    if n_act <= QR_MAX_ACT:
+        return np.linalg.qr(rng.standard_normal((n_act, m)))[0]
+    q = np.zeros((n_act, m))
+    q[rng.permutation(n_act)[:m], np.arange(m)] = rng.choice([-1.0, 1.0], m)
+    return q
 
 
-def measure(history: int, filters: int, frames: int, rng: np.random.Generator,
-            winograd: bool = False, compiled: bool = False) -> dict[str, tuple[float, float, float]]:
-    mask = DMGeometry(N_ACROSS, N_VALID).mask
-    q, _ = np.linalg.qr(rng.standard_normal((N_VALID, N_VALID - 1)))
-    basis = q.astype(np.float32)
-    cfg = config.load("nominal", [f"po4ao.history={history}", f"po4ao.filters={filters}", "po4ao.warmup_episodes=1",
-                                  f"po4ao.episode_frames={EPISODE}", "po4ao.guard_factor=1e30"])
-    hp = cfg.po4ao
-    arch = make_arch(mask, hp.history, hp.filters, hp.action_clip)
-    policy = Policy(arch, modal_projection(basis, N_CONTROLLED))
-    policy.obs_scale.fill_(0.01)
-    policy.act_scale.fill_(0.004)
-    policy.eval()
-    tensors = policy_tensors(policy)
-    obs = (0.01 * rng.standard_normal((frames + 300, N_VALID))).astype(np.float32)
-    clock = time.perf_counter_ns
-    names = ("forward", "act", "prepare_next", "runner_naive", "runner_fast", "gemm2", "traced", "compiled")
-    t = {name: np.empty(frames, np.int64) for name in names}
-
-    # forward pass alone vs the fast critical path (o_t pushed, history part prepared)
-    state = torch.randn(1, 2 * history, N_ACROSS, N_ACROSS)
-    fast = FastPolicy(arch, policy, winograd=winograd)
-    w2 = torch.randn(filters, 9 * filters)
-    cols2 = torch.randn(9 * filters, N_ACROSS * N_ACROSS)
-    z2 = torch.empty(filters, N_ACROSS * N_ACROSS)
-    variants = {}
-    if compiled:
-        with torch.inference_mode():
-            variants["traced"] = torch.jit.freeze(torch.jit.trace(policy, state))
-        variants["compiled"] = torch.compile(policy)
-    with torch.inference_mode():
-        for i in range(300 + frames):
-            o = obs[i]
-            for name, fn in variants.items():
-                t0 = clock()
-                fn(state)
-                if i >= 300:
-                    t[name][i - 300] = clock() - t0
-            t0 = clock()
-            torch.mm(w2, cols2, out=z2)
-            t1 = clock()
-            if i >= 300:
-                t["gemm2"][i - 300] = t1 - t0
-            t0 = clock()
-            policy(state)
-            t1 = clock()
-            fast.push_obs(o)
-            t2 = clock()
-            a = fast.act()
-            t3 = clock()
-            fast.push_action(a)
-            t4 = clock()
-            fast.prepare_next()
-            t5 = clock()
-            if i >= 300:
-                j = i - 300
-                t["forward"][j] = t1 - t0
-                t["act"][j] = t3 - t2
-                t["prepare_next"][j] = t5 - t4
-
-    # the runner's whole step, policy phase: reference path vs fast path (+ prepare_next between frames)
-    runners, dms = [], []
-    for fast_path in (False, True):
-        runner = EpisodeRunner(cfg, mask, basis, N_CONTROLLED)
-        runner.po4ao.set_fast(fast_path)
-        if fast_path and winograd:
-            runner.po4ao.winograd = True
-            runner.po4ao.set_fast(False)
-            runner.po4ao.set_fast(True)
-        assert runner.offer_weights(arch, tensors, 1)  # before the first Obs: resumes on it, no warm-up
-        dm = _DM(runner.n_act)
-        for i in range(EPISODE):  # the history refill (integrator), then the policy
-            dm.take(runner.step(dm.obs(obs[i])))
-        assert runner.controller == "po4ao", runner.controller
-        runners.append(runner)
-        dms.append(dm)
-    (naive, opt), (dm_naive, dm_opt) = runners, dms
-    for i in range(300 + frames):
-        o_naive, o_opt = dm_naive.obs(obs[i]), dm_opt.obs(obs[i])  # the Obs as decoded (untimed)
-        t0 = clock()
-        v = naive.step(o_naive)
-        t1 = clock()
-        dm_naive.take(v)
-        naive.take_finished()
-        t2 = clock()
-        v = opt.step(o_opt)
-        t3 = clock()
-        dm_opt.take(v)
-        opt.prepare_next()
-        opt.take_finished()
-        if i >= 300:
-            t["runner_naive"][i - 300] = t1 - t0
-            t["runner_fast"][i - 300] = t3 - t2
-    return {name: percentiles(v) for name, v in t.items() if name in variants or name not in ("traced", "compiled")}
+def stats(ns: list[int]) -> dict[str, float]:
+    us = np.asarray(ns, dtype=float) / 1e3
+    return {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)), "max": float(us.max())}
 
 
 class _DM:
@@ -171,43 +94,169 @@ class _DM:
                    applied_frame=self.frame - 1)
 
     def take(self, v: np.ndarray) -> None:
-        self.c = v.astype(np.float32)
+        self.c = np.asarray(v, np.float32)
         self.frame += 1
+
+
+def variants(n_across: int) -> list[tuple[str, str, str]]:
+    """(path, precision, why skipped or "") in table order."""
+    slow = f"skipped: n_across >= {SKIP_SLOW_AT}" if n_across >= SKIP_SLOW_AT else ""
+    out = [("reference", "fp32", slow), ("python", "fp32", slow)]
+    built, why = kernels.load()
+    out.append(("compiled", "fp32", "" if built else f"skipped: {why}"))
+    if native_bf16():
+        out.append(("compiled", "bf16", "" if built else f"skipped: {why}"))
+    return out
+
+
+def measure(history: int, filters: int, n_across: int, frames: int, rng: np.random.Generator) -> list[dict]:
+    n_valid, n_controlled = dm_size(n_across)
+    mask = DMGeometry(n_across, n_valid).mask
+    basis = orthonormal_basis(n_valid, n_controlled, rng).astype(np.float32)
+    cfg = config.load("nominal", [f"po4ao.history={history}", f"po4ao.filters={filters}", "po4ao.warmup_episodes=1",
+                                  f"po4ao.episode_frames={EPISODE}", "po4ao.guard_factor=1e30"])
+    arch = make_arch(mask, history, filters, cfg.po4ao.action_clip)
+    policy = Policy(arch, modal_projection(basis, n_controlled))
+    policy.obs_scale.fill_(0.01)
+    policy.act_scale.fill_(0.004)
+    tensors = policy_tensors(policy.eval())
+    base = {"history": history, "filters": filters, "n_across": n_across, "n_act": n_valid, "n_modes": n_controlled}
+    runs = []
+    for path, precision, skipped in variants(n_across):
+        rec = dict(base, path=path, precision=precision)
+        if skipped:
+            runs.append((rec | {"skipped": skipped}, None, None, None))
+            continue
+        inf = choose(path if path != "python" else "python", precision)
+        ctl = PO4AOController(arch, path=inf)
+        assert ctl.load(arch, tensors, 1)
+        runner = EpisodeRunner(cfg, mask, basis, n_controlled, path=inf)
+        assert runner.offer_weights(arch, tensors, 1)  # before the first Obs: resumes on it, no warm-up
+        runs.append((rec, ctl, runner, _DM(n_valid)))
+    live = [r for r in runs if r[1] is not None]
+    P = n_across * n_across
+    w2 = {"fp32": torch.randn(filters, 9 * filters)}
+    cols = {"fp32": torch.randn(9 * filters, P)}
+    z2 = {"fp32": torch.empty(filters, P)}
+    for d in ("bf16",):
+        w2[d], cols[d], z2[d] = w2["fp32"].bfloat16(), cols["fp32"].bfloat16(), z2["fp32"].bfloat16()
+    clock = time.perf_counter_ns
+    t = [{k: [] for k in ("act", "prepare_next", "runner", "layer2", "layer2_kernel")} for _ in live]
+    stages: list[dict[str, list[int]]] = [{} for _ in live]
+    err = [0.0 for _ in live]
+    obs = (0.01 * rng.standard_normal((WARMUP + frames, n_valid))).astype(np.float32)
+    for _, _, runner, dm in live:  # the history refill (integrator), then the policy
+        for i in range(EPISODE):
+            dm.take(runner.step(dm.obs(obs[i])))
+        assert runner.controller == "po4ao", runner.controller
+    with torch.inference_mode():
+        for i in range(WARMUP + frames):
+            o, timed = obs[i], i >= WARMUP
+            a_ref = None
+            for j, (rec, ctl, runner, dm) in enumerate(live):
+                d = rec["precision"]
+                t0 = clock()
+                torch.mm(w2[d], cols[d], out=z2[d])
+                t1 = clock()
+                ctl.push_obs(o)
+                t2 = clock()
+                a = ctl.reference_step() if rec["path"] == "reference" else ctl._fast.act()
+                t3 = clock()
+                if timed and rec["path"] == "compiled":
+                    for name, ns in ctl._fast._kernel.profile_act().items():
+                        stages[j].setdefault(name, []).append(ns)
+                if a_ref is None:
+                    a_ref = np.array(a, np.float32)  # the first live path (the reference where it runs)
+                elif timed:
+                    err[j] = max(err[j], float(np.max(np.abs(a - a_ref)) / max(np.max(np.abs(a_ref)), 1e-30)))
+                applied = np.clip(a_ref, -0.05, 0.05).astype(np.float32)  # every path takes the same action
+                ctl.push_action(applied)
+                t4 = clock()
+                ctl.prepare_next()
+                t5 = clock()
+                if rec["path"] == "compiled":
+                    ctl._fast._kernel.layer2_only()
+                t6 = clock()
+                ob = dm.obs(o)
+                t7 = clock()
+                v = runner.step(ob)
+                t8 = clock()
+                dm.take(v)
+                runner.prepare_next()
+                runner.take_finished()
+                if timed:
+                    t[j]["layer2"].append(t1 - t0)
+                    t[j]["act"].append(t3 - t2)
+                    t[j]["prepare_next"].append(t5 - t4)
+                    t[j]["runner"].append(t8 - t7)
+                    if rec["path"] == "compiled":
+                        t[j]["layer2_kernel"].append(t6 - t5)
+    out = []
+    live_ids = {id(r[0]): j for j, r in enumerate(live)}
+    has_ref = bool(live) and live[0][0]["path"] == "reference"
+    for rec, ctl, *_ in runs:
+        if ctl is not None:
+            j = live_ids[id(rec)]
+            rec.update(act_us=stats(t[j]["act"]), prepare_next_us=stats(t[j]["prepare_next"]),
+                       runner_step_us=stats(t[j]["runner"]), layer2_us=stats(t[j]["layer2"]),
+                       describe=ctl.describe())
+            if t[j]["layer2_kernel"]:
+                rec["layer2_kernel_us"] = stats(t[j]["layer2_kernel"])
+                rec["act_stages_us"] = {name: float(np.median(ns)) / 1e3 for name, ns in stages[j].items()
+                                        if name != "history"}
+                rec["act_warm_us"] = sum(rec["act_stages_us"].values())
+            rec["max_rel_err"] = err[j] if has_ref else None  # None: no reference ran to compare with
+        out.append(rec)
+    return out
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--frames", type=int, default=3000)
-    p.add_argument("--history", type=int, nargs="+", default=[32, 64])
-    p.add_argument("--filters", type=int, nargs="+", default=[32, 64])
+    p.add_argument("--frames", type=int, default=2000, help="timed frames per configuration")
+    p.add_argument("--history", type=int, nargs="+", default=[16, 64], help="policy history k [frames]")
+    p.add_argument("--filters", type=int, nargs="+", default=[32, 64], help="policy filters F")
+    p.add_argument("--n-across", type=int, default=17, help="DM actuators across (17 PAPYRUS, 40 SPHERE-like, 64, 128)")
     p.add_argument("--cpu", type=int, default=None, help="core to pin to (default: the last available)")
-    p.add_argument("--winograd", action="store_true", help="also time the optional NNPACK Winograd layer 2")
-    p.add_argument("--compile", action="store_true", help="also time the naive forward pass traced (TorchScript) and torch.compile'd")
+    p.add_argument("--json", type=Path, default=None, help="write the records here")
     args = p.parse_args()
     cpu = args.cpu if args.cpu is not None else available_cpus()[-1]
     placed = place_actor(cpu)
     rng = np.random.default_rng(0)
-    print(f"{datetime.date.today()}, {cpu_name()} ({os.cpu_count()} vCPU), Python {platform.python_version()}, "
-          f"torch {torch.__version__}, {torch.get_num_threads()} torch thread, pinned to core {cpu}, "
-          f"SCHED_FIFO {'on' if placed['realtime'] else 'off'}, {args.frames} frames per figure, "
-          f"17x17 DM ({N_VALID} actuators, {N_CONTROLLED} modes)")
+    module, why = kernels.load()
+    backend = module.gemm_backend() if module is not None else why
+    n_act, n_modes = dm_size(args.n_across)
+    print(f"{datetime.date.today()}, {cpu_name()} ({os.cpu_count()} vCPU; {', '.join(cpu_record()['flags'])}), "
+          f"Python {platform.python_version()}, torch {torch.__version__}, {torch.get_num_threads()} torch thread, "
+          f"pinned to core {cpu}, SCHED_FIFO {'on' if placed['realtime'] else 'off'}, {args.frames} frames per "
+          f"figure, {args.n_across}x{args.n_across} DM ({n_act} actuators, {n_modes} modes), kernel: {backend}")
     print()
-    extra = " forward TorchScript p50 / p99 [us] | forward torch.compile p50 / p99 [us] |" if args.compile else ""
-    print("| history k | filters F | layer 2 | forward naive p50 / p99 / max [us] | act (fast) p50 / p99 / max [us] "
-          "| prepare_next (between frames) p50 / p99 [us] | runner.step naive p50 / p99 / max [us] "
-          "| runner.step fast p50 / p99 / max [us] | runner speed-up (p50) | layer-2 GEMM alone p50 [us] (GFLOP/s) |" + extra)
-    print("|---|---|---|---|---|---|---|---|---|---|" + ("---|---|" if args.compile else ""))
-    fmt = lambda x: f"{x[0]:.0f} / {x[1]:.0f} / {x[2]:.0f}"  # noqa: E731
+    print("| k | F | path | precision | act p50 / p99 / max [us] | prepare_next p50 / p99 [us] "
+          "| runner.step p50 / p99 / max [us] | layer 2 torch.mm p50 [us] | layer 2 in kernel p50 [us] "
+          "| act / layer 2 (torch.mm) | act / layer 2 in kernel | act warm p50 [us] (/ its layer-2 stage) "
+          "| max rel err |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    fmt = lambda x: f"{x['p50']:.0f} / {x['p99']:.0f} / {x['max']:.0f}"  # noqa: E731
+    records = []
     for k in args.history:
         for f in args.filters:
-            for wino in ((False, True) if args.winograd else (False,)):
-                r = measure(k, f, args.frames, rng, winograd=wino, compiled=args.compile and not wino)
-                gflops = 2 * f * 9 * f * N_ACROSS**2 / (r["gemm2"][0] * 1e3)
-                more = "".join(f" {r[v][0]:.0f} / {r[v][1]:.0f} |" if v in r else " - |" for v in ("traced", "compiled")) if args.compile else ""
-                print(f"| {k} | {f} | {'Winograd (option)' if wino else 'GEMM (exact)'} | {fmt(r['forward'])} | {fmt(r['act'])} "
-                      f"| {r['prepare_next'][0]:.0f} / {r['prepare_next'][1]:.0f} | {fmt(r['runner_naive'])} "
-                      f"| {fmt(r['runner_fast'])} | {r['runner_naive'][0] / r['runner_fast'][0]:.1f}x "
-                      f"| {r['gemm2'][0]:.0f} ({gflops:.0f}) |{more}", flush=True)
+            for r in measure(k, f, args.n_across, args.frames, rng):
+                records.append(r)
+                if "skipped" in r:
+                    print(f"| {k} | {f} | {r['path']} | {r['precision']} | {r['skipped']} | | | | | | | | |", flush=True)
+                    continue
+                l2k = f"{r['layer2_kernel_us']['p50']:.0f}" if "layer2_kernel_us" in r else "-"
+                rk = f"{r['act_us']['p50'] / r['layer2_kernel_us']['p50']:.2f}" if "layer2_kernel_us" in r else "-"
+                aw = (f"{r['act_warm_us']:.0f} ({r['act_warm_us'] / r['act_stages_us']['layer2']:.2f})"
+                      if "act_warm_us" in r else "-")
+                e = "-" if r["max_rel_err"] is None else ("ref" if r["path"] == "reference" else f"{r['max_rel_err']:.1e}")
+                print(f"| {k} | {f} | {r['path']} | {r['precision']} | {fmt(r['act_us'])} "
+                      f"| {r['prepare_next_us']['p50']:.0f} / {r['prepare_next_us']['p99']:.0f} | {fmt(r['runner_step_us'])} "
+                      f"| {r['layer2_us']['p50']:.0f} | {l2k} | {r['act_us']['p50'] / r['layer2_us']['p50']:.2f} "
+                      f"| {rk} | {aw} | {e} |",
+                      flush=True)
+    if args.json:
+        args.json.write_text(json.dumps({"cpu": cpu_record(), "date": str(datetime.date.today()), "torch": torch.__version__,
+                                         "kernel": backend, "records": records}, indent=1))
 
 
 if __name__ == "__main__":

@@ -1,6 +1,10 @@
 """The realtime loop at 1 kHz with the learner training beside it.
 
     .venv/bin/python benchmarks/realtime_loop.py [--hz 1000] [--seconds 60] [--configs 16x32 64x64] [--out DIR]
+        [--before-python OTHER_CHECKOUT/.venv/bin/python] [--json PATH] [--spin-wait on off]
+
+`--before-python` runs each size a second time with that interpreter's venv (the other checkout's
+services), right after this checkout's (`--python`), so that before/after share the host and the hour.
 
 For each policy size (history x filters), one fresh set of processes on the `--scenario` (PAPYRUS's
 17x17 DM by default) with `loop.loop_hz = --hz` and the plant in realtime mode (it ticks on the
@@ -23,7 +27,8 @@ stops everything. Reported, per size:
   (`latency_us`) over its newest 5000 frames (its status at the window's end), and guard events in the window (a guarded episode runs the
   integrator, so the policy did not answer those frames);
 - learner cycles and policy versions published during the run.
-Prints a markdown table for docs/benchmarks.md and writes realtime.json into the output folder.
+Prints a markdown table for docs/benchmarks.md and writes realtime.json into the output folder
+(and to `--json PATH`): one row per size and code.
 """
 
 from __future__ import annotations
@@ -38,36 +43,18 @@ import threading
 import time
 from pathlib import Path
 
-from machine import cpu_name
+from machine import cpu_name, cpu_record
+from services import argv_for, fifo_permitted, wait_for
 
 from po4ao.common import config
 from po4ao.actor.options import ActorOptions
 from po4ao.compose.children import Children
 from po4ao.learner.options import LearnerOptions
 from po4ao.plant.options import PlantOptions
-from po4ao.compose.launch import Watch, new_loop_name, plant_endpoint, service_argv
+from po4ao.compose.launch import Watch, new_loop_name, plant_endpoint
 
 
-def fifo_permitted() -> bool:
-    """Whether this process may use SCHED_FIFO (tried on itself, then undone)."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        return True
-    except (PermissionError, AttributeError):
-        return False
-
-
-def wait_for(pred, timeout_s: float, children: Children, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not pred():
-        children.check(what)
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"{what}: not reached in {timeout_s:.0f} s")
-        time.sleep(0.2)
-
-
-def one_size(args, history: int, filters: int, out: Path) -> dict:
+def one_size(args, history: int, filters: int, out: Path, python: Path, spin_wait: str | None = None) -> dict:
     sets = [f"loop.loop_hz={args.hz}", "plant.mode=realtime", f"po4ao.history={history}", f"po4ao.filters={filters}",
             f"po4ao.warmup_episodes={args.warmup_episodes}", f"po4ao.pretrain_cycles={args.pretrain_cycles}",
             f"po4ao.guard_factor={args.guard_factor}"]
@@ -81,12 +68,13 @@ def one_size(args, history: int, filters: int, out: Path) -> dict:
     rt = 20 if fifo_permitted() else None
     loop, ep = new_loop_name("rt"), plant_endpoint()
     with Children() as children, Watch(loop, [ep]) as watch:
-        children.start("plant", service_argv("plant", cfg_path, loop, ep, [], PlantOptions(
+        children.start("plant", argv_for(python, "plant", cfg_path, loop, ep, [], PlantOptions(
             progress=False, summary_json=out / "plant.json", rt_priority=rt)), out / "plant.log", cpu=plant_cpu)
-        children.start("learner", service_argv("learner", cfg_path, loop, None, [ep], LearnerOptions(
+        children.start("learner", argv_for(python, "learner", cfg_path, loop, None, [ep], LearnerOptions(
             device="cpu", cpu=learner_cpu, summary_json=out / "learner.json")), out / "learner.log")
-        children.start("actor", service_argv("actor", cfg_path, loop, None, [ep], ActorOptions(
-            cpu=actor_cpu, wait_learner=120, summary_json=out / "actor.json")), out / "actor.log")
+        children.start("actor", argv_for(python, "actor", cfg_path, loop, None, [ep], ActorOptions(
+            cpu=actor_cpu, wait_learner=120, summary_json=out / "actor.json",
+            **({"spin_wait": spin_wait} if spin_wait else {}))), out / "actor.log")
         watch.wait_alive(("plant", "actor", "learner"), children, threading.Event(), 180)
 
         def policy_in_loop() -> bool:
@@ -137,23 +125,34 @@ def main() -> int:
     p.add_argument("--lead-s", type=float, default=6.0, help="wait after the policy enters the loop before the window [s]")
     p.add_argument("--max-settle-s", type=float, default=1200.0, help="give up when no policy reaches the loop by then [s]")
     p.add_argument("--out", type=Path, default=Path("runs") / f"realtime-{time.strftime('%Y%m%d-%H%M%S')}")
+    p.add_argument("--python", type=Path, default=Path(sys.executable), help="interpreter of the 'after' checkout's venv")
+    p.add_argument("--before-python", type=Path, default=None,
+                   help="interpreter of the 'before' checkout's venv: each size runs with it too (default: after only)")
+    p.add_argument("--json", type=Path, default=None, help="also write the result (realtime.json) here")
+    p.add_argument("--spin-wait", nargs="+", default=None, choices=["auto", "on", "off"],
+                   help="the after-code actor's --spin-wait; several: one row each, alternated (default: its own default)")
     args = p.parse_args()
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
-    result = {"date": str(datetime.date.today()), "machine": cpu_name(), "python": platform.python_version(),
+    afters = [(f"after (spin {w})", args.python, w) for w in args.spin_wait] if args.spin_wait else [("after", args.python, None)]
+    pythons = afters + ([("before", args.before_python, None)] if args.before_python else [])
+    result = {"date": str(datetime.date.today()), "machine": cpu_name(), "cpu": cpu_record(), "python": platform.python_version(),
               "scenario": args.scenario, "command": " ".join(sys.argv), "rows": []}
     print(f"{result['date']}, {result['machine']}, Python {result['python']}, scenario {args.scenario}, "
           f"{args.hz:.0f} Hz, {args.seconds:.0f} s window\n")
-    print("| history | filters | dropped in window | safe-mode frames | end-to-end p50 / p99 / max [us] "
+    print("| code | history | filters | dropped in window | safe-mode frames | end-to-end p50 / p99 / max [us] "
           "| actor step p50 / p99 / max [us] | actor obs->cmd p50 / p99 [us] | guard events | learner cycles (mean s) |")
-    print("|---|---|---|---|---|---|---|---|---|", flush=True)
-    for c in args.configs:  # each row as soon as it is measured
+    print("|---|---|---|---|---|---|---|---|---|---|", flush=True)
+    for c, (label, python, spin) in ((c, lp) for c in args.configs for lp in pythons):  # each row as soon as it is measured
         k, f = (int(x) for x in c.lower().split("x"))
-        r = one_size(args, k, f, out / c)
+        r = {"code": label, "python_bin": str(python), "spin_wait": spin,
+             **one_size(args, k, f, out / f"{c}-{label.replace(' (', '-').replace(' ', '-').rstrip(')')}", python, spin)}
         result["rows"].append(r)
-        (out / "realtime.json").write_text(json.dumps(result, indent=2) + "\n")
+        for path in (out / "realtime.json", args.json):
+            if path is not None:
+                path.write_text(json.dumps(result, indent=2) + "\n")
         e, s, a = r["e2e_latency_us"], r["actor_step_us"], r["actor_latency_us"]
-        print(f"| {r['history']} | {r['filters']} | {r['window_dropped']} / {r['window_frames']} ({r['dropped_pct']:.3f} %) "
+        print(f"| {label} | {r['history']} | {r['filters']} | {r['window_dropped']} / {r['window_frames']} ({r['dropped_pct']:.3f} %) "
               f"| {r['window_safe_mode_frames']} "
               f"| {e['p50']:.0f} / {e['p99']:.0f} / {e['max']:.0f} | {s['p50']:.0f} / {s['p99']:.0f} / {s['max']:.0f} "
               f"| {a['p50']:.0f} / {a['p99']:.0f} | {r['window_guard_events']} | {r['learner_cycles']} ({r['learner_cycle_s_mean'] or 0:.1f}) |",

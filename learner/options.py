@@ -5,6 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from po4ao.common.service.affinity import AffinityError, parse_cpus
+from po4ao.learner.precision import PRECISIONS
+
 DEVICES = ("auto", "cpu", "cuda")
 """Values of --device."""
 
@@ -15,10 +18,12 @@ class LearnerOptions:
 
     device: str = field(default="auto", metadata={"choices": DEVICES})
     """Where to train: auto = cuda if torch sees a GPU, else cpu."""
-    cpu: int | None = None
-    """Pin the learner to this core (sched_setaffinity); on the CPU it then trains with one thread."""
+    cpu: str | None = field(default=None, metadata={"metavar": "CORES"})
+    """Pin the learner to these cores (sched_setaffinity): one (1) or a set (0-3, 0,2,5); on the CPU it then trains with one torch thread per core."""
     threads: int | None = None
-    """torch threads on the CPU (default: 1 when pinned, torch's default otherwise)."""
+    """torch threads on the CPU (default: the --cpu set's size when pinned, torch's default otherwise)."""
+    precision: str = field(default="auto", metadata={"choices": PRECISIONS})
+    """Training arithmetic: bf16 autocast or fp32; auto = bf16 where the CPU (amx_bf16 / avx512_bf16) or the GPU runs it natively, else fp32 (weights, optimiser and losses stay fp32)."""
     checkpoint: Path | None = None
     """Resume from this file if it exists; save there every --checkpoint-every seconds and at exit (a local file of ours only: it is unpickled when loaded)."""
     checkpoint_every: float = 30.0
@@ -36,5 +41,9 @@ class LearnerOptions:
             raise ValueError("--max-versions must be >= 1")
         if self.threads is not None and self.threads < 1:
             raise ValueError("--threads must be >= 1")
+        try:
+            parse_cpus(self.cpu)
+        except AffinityError as exc:
+            raise ValueError(str(exc)) from None
         if self.checkpoint_every < 0 or self.wait_plant < 0:
             raise ValueError("--checkpoint-every and --wait-plant must be >= 0")

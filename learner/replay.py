@@ -36,7 +36,8 @@ def state_from_rows(obs: np.ndarray, actions: np.ndarray, t: int, history: int) 
     obs, actions: (..., T, n_act), row i = frame i of one episode (o_i and the DM's action a_i taken
     after it); any leading axes (a batch of windows) are kept. Returns
     obs_hist = (o_t, o_(t-1), ..., o_(t-k+1)) and act_hist = (a_(t-1), ..., a_(t-k)), (..., k, n_act)
-    each, k = history; needs k <= t < T. Trainer._batch builds every training state through this.
+    each, k = history; needs k <= t < T. The reference for the Trainer's batched state building
+    (which gathers the same rows in one pass; a test holds the two equal).
     """
     obs, actions = np.asarray(obs), np.asarray(actions)
     k, T = history, obs.shape[-2]
@@ -169,32 +170,47 @@ class Replay:
             return np.zeros((0, n), np.float32), np.zeros((0, n), np.float32)
         return np.concatenate([o for o, _ in rows]), np.concatenate([a for _, a in rows])
 
-    def sample(self, batch: int, rng: np.random.Generator, warmup_share: float) -> tuple[np.ndarray, np.ndarray]:
+    def sample(self, batch: int, rng: np.random.Generator, warmup_share: float,
+               out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """`batch` valid windows (of `window` rows, each inside one episode): (B, window, n_act) obs and actions.
 
         With policy episodes holding valid windows, round(batch * warmup_share) windows come from
-        the warm-up buffer.
+        the warm-up buffer (first), the rest from the policy episodes; within each, uniform over the
+        valid windows. out: float32 (B, window, n_act) arrays to fill and return (no allocation).
         """
+        if not self.n_episodes:
+            raise ValueError("the replay holds no episode to sample from")
         has_policy = any(len(e.starts) for e in self.policy)
         n_warm = batch if not has_policy else int(round(batch * warmup_share))
-        parts = [self._from(self.warmup, n_warm, rng), self._from(list(self.policy), batch - n_warm, rng)]
-        parts = [p for p in parts if p is not None]
-        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+        n_act = (self.warmup or list(self.policy))[0].obs.shape[1]
+        if out is None:
+            out = (np.empty((batch, self.window, n_act), np.float32), np.empty((batch, self.window, n_act), np.float32))
+        obs, act = out
+        if obs.shape != (batch, self.window, n_act) or act.shape != obs.shape:
+            raise ValueError(f"sample buffers {obs.shape}, {act.shape} are not ({batch}, {self.window}, {n_act})")
+        self._into(self.warmup, rng, obs[:n_warm], act[:n_warm])
+        self._into(self.policy, rng, obs[n_warm:], act[n_warm:])
+        return obs, act
 
-    def _from(self, episodes: list[Episode], n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray] | None:
+    def _into(self, episodes, rng: np.random.Generator, obs: np.ndarray, act: np.ndarray) -> None:
+        n = len(obs)
         if n <= 0:
-            return None
-        counts = np.array([len(e.starts) for e in episodes])
-        if counts.sum() == 0:
+            return
+        counts = np.fromiter((len(e.starts) for e in episodes), np.int64, count=len(episodes))
+        total = int(counts.sum())
+        if total == 0:
             raise ValueError(f"no episode holds a valid window of {self.window} frames")
-        ep = rng.choice(len(episodes), size=n, p=counts / counts.sum())  # uniform over all valid windows
-        obs, act = [], []
+        ends = np.cumsum(counts)
+        pick = rng.integers(total, size=n)  # uniform over all valid windows
+        ep = np.searchsorted(ends, pick, side="right")
+        at = pick - (ends[ep] - counts[ep])
         L = self.window
-        for e in ep:
-            s = int(episodes[e].starts[rng.integers(counts[e])])
-            obs.append(episodes[e].obs[s : s + L])
-            act.append(episodes[e].actions[s : s + L])
-        return np.stack(obs), np.stack(act)
+        eps = episodes if isinstance(episodes, list) else list(episodes)
+        for i, (e, j) in enumerate(zip(ep.tolist(), at.tolist())):
+            src = eps[e]
+            s = int(src.starts[j])
+            obs[i] = src.obs[s : s + L]
+            act[i] = src.actions[s : s + L]
 
     def state_dict(self) -> dict[str, Any]:
         def pack(e: Episode) -> dict[str, Any]:

@@ -15,8 +15,10 @@ replay); after each it publishes `PolicyWeights` (version = trainer.version, inc
 restarts) and checkpoints every `--checkpoint-every` seconds and at exit. Status (~1 Hz: replay,
 version, losses, cycle time, gaps, rejections) comes from its own thread.
 
-`--device auto` trains on CUDA when torch sees a GPU, else on the CPU; `--cpu N` pins the process
-to core N (on the CPU: the training threads; with CUDA: the host thread). Nothing received is ever
+`--device auto` trains on CUDA when torch sees a GPU, else on the CPU; `--cpu N` (or a set: 0-3,
+0,2,5) pins the process to those cores (on the CPU: the training threads, one torch thread per core
+unless --threads; with CUDA: the host thread); `--precision auto` trains under bf16 autocast where
+the hardware has native bf16 (`po4ao.learner.precision`). The log names placement and precision. Nothing received is ever
 unpickled: weights travel as named float32 arrays, and the only `torch.load` is of our own local
 checkpoint file (`po4ao.learner.checkpoint`).
 """
@@ -35,7 +37,7 @@ import numpy as np
 
 from po4ao.common import config as config_mod
 from po4ao.common.rerun_log import Recorder
-from po4ao.common.service.affinity import AffinityError, pin_to_cpu, single_torch_thread
+from po4ao.common.service.affinity import AffinityError, describe_cpus, pin_to_cpus, single_torch_thread
 from po4ao.common.service.counting import Counters, merged
 from po4ao.common.service.options import Invocation, OptionError, ServiceCommand
 from po4ao.common.transport.calibration_link import fetch_calibration
@@ -150,8 +152,9 @@ class LearnerService:
             self.replay.start(self.n_act)
             self.bus.liveliness_token(k.alive("learner"))
             self.state = "waiting_warmup"
-            log.info("learner ready: loop %r, device %s, %d actuators, %d controlled modes, version %d",
-                     k.loop_name, self.device, self.n_act, cal.n_controlled, self.trainer.version)
+            log.info("learner ready: loop %r, device %s, precision %s (%s), %d actuators, %d controlled modes, version %d",
+                     k.loop_name, self.device, getattr(self.trainer, "precision", "?"),
+                     getattr(self.trainer, "precision_why", "?"), self.n_act, cal.n_controlled, self.trainer.version)
             try:
                 self._train()
             finally:
@@ -186,7 +189,7 @@ class LearnerService:
         from .training import Trainer
 
         return Trainer(self.cfg.po4ao, mask, modal_basis, n_controlled, self.cfg.control.leak,
-                       device=self.device, seed=self.cfg.po4ao.seed)
+                       device=self.device, seed=self.cfg.po4ao.seed, precision=self.opts.precision)
 
     # -- training -----------------------------------------------------------------------------------
     def _train(self) -> None:
@@ -344,17 +347,18 @@ def _serve(inv: Invocation) -> dict[str, Any] | None:
     opts: LearnerOptions = inv.opts
     try:
         device = resolve_device(opts.device)
-        pin_to_cpu(opts.cpu)
+        cpus = pin_to_cpus(opts.cpu)
     except (AffinityError, RuntimeError) as exc:
         raise OptionError(str(exc)) from None
+    where = f"cores {describe_cpus(cpus)}" + (" (pinned)" if opts.cpu is not None else " (not pinned)")
     if device == "cpu":
         import torch
 
-        if opts.threads is not None:
-            torch.set_num_threads(opts.threads)
-        elif opts.cpu is not None:
-            single_torch_thread()
-    log.info("training on %s", device)
+        threads = opts.threads or (len(cpus) if opts.cpu is not None else None)
+        if threads is not None:
+            single_torch_thread(threads)
+        where += f", {torch.get_num_threads()} torch thread(s)"
+    log.info("training on %s: %s", device, where)
     from po4ao.common.transport.bus import Bus
 
     with Bus(inv.bus_cfg, role="learner") as bus, Recorder("learner", inv.rerun) as recorder:

@@ -10,10 +10,16 @@ a_(t-k..t-1); the dynamics also needs the candidate a_t and the target o_(t+1).
   ends; they travel with the policy weights);
 - Adam, gradient-norm clipping; after warm-up, `pretrain_cycles` cycles run before the first policy
   version (each call of `train_cycle` is one cycle, so a service can stop between them).
+
+Speed (the algorithm is unchanged by any of it): the ensemble runs batched (`Dynamics`); states are
+channels-last (the layout oneDNN's convolutions run fastest in on the CPU), built by one gather
+into preallocated buffers, and the rollout shifts them in that layout; with precision "bf16" the
+forward passes run under bf16 autocast (master weights, optimiser and losses fp32).
 """
 
 from __future__ import annotations
 
+import contextlib
 import time
 from typing import Any
 
@@ -23,7 +29,8 @@ import torch
 from po4ao.common.config import PO4AOConfig
 from po4ao.common.control.networks import Dynamics, Policy, make_arch, modal_projection, policy_tensors, to_grid
 
-from .replay import Replay, WindowCounts, state_from_rows
+from .precision import resolve_precision
+from .replay import Replay, WindowCounts
 
 
 class Trainer:
@@ -36,7 +43,9 @@ class Trainer:
         leak: float,
         device: str = "cpu",
         seed: int | None = None,
+        precision: str = "fp32",
     ):
+        """precision: "fp32", "bf16" (autocast) or "auto" (bf16 where native: `resolve_precision`)."""
         self.hp = hp
         self.leak = leak
         self.device = torch.device(device)
@@ -46,6 +55,9 @@ class Trainer:
         self.arch = make_arch(mask, hp.history, hp.filters, hp.action_clip)
         self.policy = Policy(self.arch, modal_projection(modal_basis, n_controlled)).to(self.device)
         self.dynamics = Dynamics(self.arch, hp.ensemble).to(self.device)
+        self.precision, self.precision_why = resolve_precision(precision, self.device.type)
+        self.policy.to(memory_format=torch.channels_last)
+        self.dynamics.to(memory_format=torch.channels_last)
         self.policy_opt = torch.optim.Adam(self.policy.parameters(), lr=hp.learning_rate)
         self.dynamics_opt = torch.optim.Adam(self.dynamics.parameters(), lr=hp.learning_rate)
         self.replay = Replay(hp.replay_episodes, hp.history + 2)
@@ -56,6 +68,12 @@ class Trainer:
         self.scales_set = False
         self._index = self.policy.index
         self._n = self.arch["n_across"]
+        self._buffers: dict[str, Any] = {}
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        if self.precision == "bf16":
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
 
     # -- data --------------------------------------------------------------------------------------
     def add_episode(self, obs: np.ndarray, actions: np.ndarray, warmup: bool, *, frames: np.ndarray | None = None,
@@ -80,22 +98,36 @@ class Trainer:
         self.policy.act_scale.fill_(float(act.std()) or 1.0)
 
     def _batch(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(state s_t, action a_t, target o_(t+1)), normalised, from windows of k + 2 frames."""
-        k = self.hp.history
-        o, a = self.replay.sample(self.hp.batch_size, self.rng, self.hp.warmup_share)
-        o_hist, a_hist = state_from_rows(o, a, k, k)  # row k of each window is frame t
-        obs_scale, act_scale = self.policy.obs_scale, self.policy.act_scale
-        og = to_grid(torch.as_tensor(o_hist, device=self.device) / obs_scale, self._index, self._n)
-        ag = to_grid(torch.as_tensor(a_hist, device=self.device) / act_scale, self._index, self._n)
-        state = torch.cat([og, ag], dim=1)
-        action = torch.as_tensor(a[:, k], device=self.device) / act_scale
-        target = torch.as_tensor(o[:, k + 1], device=self.device) / obs_scale
-        return state, action, target
+        """(state s_t, action a_t, target o_(t+1)), normalised, from windows of k + 2 frames.
+
+        The state is channels-last, filled in place into a buffer the next call reuses (the same
+        rows `state_from_rows` takes, gridded as `to_grid` does: a test holds them equal)."""
+        k, B, n = self.hp.history, self.hp.batch_size, self._n
+        b = self._buffers
+        if not b:
+            n_act = len(self._index)
+            b["o"] = np.empty((B, k + 2, n_act), np.float32)
+            b["a"] = np.empty((B, k + 2, n_act), np.float32)
+            # state channels: o_t .. o_(t-k+1) (rows k .. 1), then a_(t-1) .. a_(t-k) (rows k-1 .. 0)
+            b["o_rows"] = torch.arange(k, 0, -1, device=self.device)
+            b["a_rows"] = torch.arange(k - 1, -1, -1, device=self.device)
+            b["grid"] = torch.zeros(B, n * n, 2 * k, device=self.device)  # cells outside the pupil stay 0
+        o_np, a_np = self.replay.sample(B, self.rng, self.hp.warmup_share, out=(b["o"], b["a"]))
+        o = torch.from_numpy(o_np).to(self.device, non_blocking=True)
+        a = torch.from_numpy(a_np).to(self.device, non_blocking=True)
+        inv_o, inv_a = 1.0 / self.policy.obs_scale, 1.0 / self.policy.act_scale
+        grid = b["grid"]
+        grid[:, :, :k].index_copy_(1, self._index, o.index_select(1, b["o_rows"]).transpose(1, 2) * inv_o)
+        grid[:, :, k:].index_copy_(1, self._index, a.index_select(1, b["a_rows"]).transpose(1, 2) * inv_a)
+        state = grid.view(B, n, n, 2 * k).permute(0, 3, 1, 2)
+        return state, a[:, k] * inv_a, o[:, k + 1] * inv_o
 
     # -- the two losses ------------------------------------------------------------------------------
     def _dynamics_step(self) -> float:
         state, action, target = self._batch()
-        loss = ((self.dynamics(state, action) - target) ** 2).mean()
+        with self._autocast():
+            pred = self.dynamics(state, action)
+        loss = ((pred.float() - target) ** 2).mean()
         self.dynamics_opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.dynamics.parameters(), self.hp.grad_clip)
@@ -103,18 +135,23 @@ class Trainer:
         return float(loss.detach())
 
     def rollout_loss(self, state: torch.Tensor) -> torch.Tensor:
-        """sum over the horizon of mean(o~^2) + lambda mean(a^2), next state = ensemble mean."""
-        k, lam = self.hp.history, self.hp.action_penalty
-        loss = state.new_zeros(())
-        for _ in range(self.hp.horizon):
-            a = self.policy(state)
-            o_next = self.dynamics(state, a).mean(0)
-            loss = loss + (o_next**2).mean() + lam * (a**2).mean()
-            state = torch.cat(
-                [to_grid(o_next, self._index, self._n).unsqueeze(1), state[:, : k - 1],
-                 to_grid(a, self._index, self._n).unsqueeze(1), state[:, k : 2 * k - 1]],
-                dim=1,
-            )
+        """sum over the horizon of mean(o~^2) + lambda mean(a^2), next state = ensemble mean.
+
+        The state is shifted as (B, n*n, 2k) cell rows (a channels-last state's own memory): the
+        new o and a enter at channels 0 and k, the oldest of each drops out."""
+        k, lam, n, H = self.hp.history, self.hp.action_penalty, self._n, self.hp.horizon
+        B = state.shape[0]
+        rows = state.permute(0, 2, 3, 1).reshape(B, n * n, 2 * k)  # a view when channels-last
+        loss = state.new_zeros((), dtype=torch.float32)
+        with self._autocast():  # one context for the whole rollout: the weights are cast once, not per step
+            for h in range(H):
+                s = rows.view(B, n, n, 2 * k).permute(0, 3, 1, 2)
+                a = self.policy(s).float()
+                o_next = self.dynamics(s, a).float().mean(0)
+                loss = loss + (o_next**2).mean() + lam * (a**2).mean()
+                if h + 1 < H:  # the last step's next state is never used
+                    rows = torch.cat([to_grid(o_next, self._index, n).view(B, n * n, 1), rows[:, :, : k - 1],
+                                      to_grid(a, self._index, n).view(B, n * n, 1), rows[:, :, k : 2 * k - 1]], dim=2)
         return loss
 
     def _policy_step(self) -> float:
@@ -162,7 +199,7 @@ class Trainer:
 
     def policy_message(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         """(arch, tensors) for a PolicyWeights message."""
-        return dict(self.arch), policy_tensors(self.policy)
+        return dict(self.arch), {k: np.ascontiguousarray(v) for k, v in policy_tensors(self.policy).items()}
 
     # -- checkpoints (the learner's own files; never from the network) --------------------------------
     def state_dict(self) -> dict[str, Any]:

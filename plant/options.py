@@ -17,6 +17,8 @@ class PlantOptions:
     """Stop after this many frames (default: standalone 10000, service: run until stopped) [frames]."""
     rt_priority: int | None = None
     """Run the loop thread at SCHED_FIFO N and Zenoh's threads at N+1, so that they preempt it (where permitted; default: normal scheduling). Pin the plant with taskset."""
+    lockstep_prefetch: bool = True
+    """Lockstep: measure the next frame while the actor computes (loop delay >= 2 frames: the same frames, ~1.3x the frames/s on 2 cores; the Cmd's arrival stamp may lag by the Python parts of the simulation; --no-lockstep-prefetch: one after the other)."""
     wait_actor: float = 60.0
     """Lockstep: longest wait for a live actor before frame 0 [s]."""
     stats_from: int | None = None

@@ -33,8 +33,9 @@ import numpy as np
 from po4ao.common.service.options import Invocation, ServiceCommand
 from po4ao.common import config as config_mod
 from po4ao.common.service.affinity import lower_this_thread, try_realtime_priority
+from po4ao.common.transport.frame_codec import FrameReader, ObsWriter
 from po4ao.common.transport.keys import Keys
-from po4ao.common.transport.messages import Calibration, Cmd, MessageError, Obs, Science, Status, decode, encode
+from po4ao.common.transport.messages import Calibration, Cmd, MessageError, Science, Status, encode
 from po4ao.common.rerun_log import ColumnBuffer, Recorder
 from po4ao.common.service.counting import merged
 from po4ao.common.telemetry import TelemetryWriter
@@ -150,6 +151,8 @@ class PlantService:
         self._status_pub = bus.publisher(k.status("plant"), kind="lossy")
         self._science_pub = bus.publisher(k.science, kind="lossy")
         self._cmd_sub = bus.subscribe(k.cmd, kind="latest", size=64)
+        self._obs_writer = ObsWriter(loop=k.loop_name, session=bus.zid, n_act=self.n_act)
+        self._cmd_reader = FrameReader(Cmd, loop=k.loop_name, n_act=self.n_act)
         bus.queryable(k.calibration, lambda _payload: calibration)
         bus.watch_liveliness(k.alive_any("actor"), self._on_actor)
         bus.liveliness_token(k.alive("plant"))
@@ -194,10 +197,9 @@ class PlantService:
         """Publish the current frame's Obs (and its science image, when it has one); when [clock ns]."""
         st = self.stepper
         f = st.current
-        self._obs_pub.put(encode(Obs(loop=self.keys.loop_name, session=self.bus.zid, seq=self._seq["obs"], t_ns=self.clock.time_ns(),
-                                     frame=f.frame, obs=f.obs.astype(np.float32), residual_nm=float(f.residual_nm),
-                                     safe_mode=self.safe_mode, applied_command=st.applied_command,
-                                     applied_source=st.applied_source, applied_frame=st.applied_frame)))
+        # into the writer's preallocated payload (float64 obs written as float32 in place)
+        self._obs_pub.put(self._obs_writer.encode(self._seq["obs"], self.clock.time_ns(), f.frame, f.obs, float(f.residual_nm),
+                                                  self.safe_mode, st.applied_command, st.applied_source, st.applied_frame))
         self._seq["obs"] += 1
         if f.psf is not None:
             self._publish_science(f)
@@ -228,7 +230,7 @@ class PlantService:
     def _valid_cmd(self, payload: bytes, frame: int) -> Cmd | None:
         """The Cmd in `payload` if it is valid, from the loop's actor and for `frame`; else None (counted)."""
         try:
-            cmd = decode(payload, Cmd, loop=self.keys.loop_name, n_act=self.n_act)
+            cmd = self._cmd_reader.decode(payload)  # into the reader's buffers, valid until the next one
         except MessageError as exc:
             self.counts.rejected_cmds.add(exc.reason, str(exc))
             return None
@@ -250,7 +252,7 @@ class PlantService:
         self.timing.frame(frame, latency_ns, False, version > 0)
         self.counts.cmd_frames += 1
         self._set_safe_mode(False)
-        return HeldCommand(np.asarray(cmd.command, dtype=float), version, frame)
+        return HeldCommand(np.array(cmd.command, dtype=float), version, frame)  # a copy: it outlives the reader's buffer
 
     def _hold(self, frame: int, held: HeldCommand) -> None:
         """A live actor missed the tick of `frame` (realtime), or its command was discarded (fault
@@ -315,12 +317,18 @@ class PlantService:
         clock, period = self.clock, 1.0 / self.cfg.loop.loop_hz
         next_step = clock.perf_counter()
         held = HeldCommand()  # the actor's last command: what a discarded (injected) command's frame holds
+        ahead = self.opts.lockstep_prefetch and self.stepper.system.delay >= 2
+        if ahead:
+            log.info("lockstep: each next frame is measured while the actor computes (loop delay %d frames)",
+                     self.stepper.system.delay)
         while not self._done():
             if self.cfg.plant.paced:  # at most loop_hz; a frame that took longer is not made up by a burst
                 next_step = max(next_step + period, clock.perf_counter())
                 clock.sleep_until(next_step)
             frame = self.stepper.current.frame
             t_pub = self._publish_obs()
+            if ahead:  # the same frames as without (the delay hides v_t from frame t + 1); the numba
+                self.stepper.prefetch()  # kernels run without the GIL, so the Cmd is mostly stamped when it comes
             drop = self.injector.drop()  # drawn every frame, whatever the actor does: the schedule is the seed's
             wait = self._lockstep_wait(period)
             cmd, t_cmd = self._take_cmd(frame, clock.perf_counter() + wait)

@@ -11,7 +11,8 @@ warm-up standard deviations:  [o_t, o_(t-1), ..., o_(t-k+1), a_(t-1), ..., a_(t-
   orthonormal columns spanning the m controlled modes: F = Q Q^T) and applied as two thin products:
   2 n_act m multiply-adds and n_act m numbers instead of n_act^2 (what lets ELT-size DMs fit).
 - Dynamics: an ensemble of E networks of the same kind with the candidate action a_t as one more
-  input channel, predicting o_(t+1) as o_t plus a learned increment.
+  input channel, predicting o_(t+1) as o_t plus a learned increment; the members run batched
+  (grouped convolutions), one stack for the whole ensemble.
 """
 
 from __future__ import annotations
@@ -106,19 +107,63 @@ class Policy(nn.Module):
 
 
 class Dynamics(nn.Module):
-    """p_omega: (normalised state, normalised action (B, n_act)) -> predicted o_(t+1), (E, B, n_act)."""
+    """p_omega: (normalised state, normalised action (B, n_act)) -> predicted o_(t+1), (E, B, n_act).
+
+    The E members run batched, as one stack: layer 1 is one conv with E F outputs (the members share
+    its input), layers 2 and 3 are grouped convs (groups=E). Member e owns output channels
+    e F .. (e + 1) F - 1 of layers 1-2 and channel e of layer 3; its weights are those of a
+    separate `_conv_stack` (`member`, `load_members`), initialised alike (same fan-in per member).
+    """
 
     def __init__(self, arch: dict[str, Any], ensemble: int):
         super().__init__()
         k, f = arch["history"], arch["filters"]
-        self.n_across = arch["n_across"]
-        self.members = nn.ModuleList([_conv_stack(2 * k + 1, f) for _ in range(ensemble)])
+        if ensemble < 1:
+            raise ValueError(f"the dynamics ensemble needs >= 1 member, not {ensemble}")
+        self.n_across, self.ensemble, self.filters = arch["n_across"], int(ensemble), int(f)
+        e = self.ensemble
+        self.net = nn.Sequential(
+            nn.Conv2d(2 * k + 1, e * f, 3, padding=1),
+            nn.LeakyReLU(0.01),
+            nn.Conv2d(e * f, e * f, 3, padding=1, groups=e),
+            nn.LeakyReLU(0.01),
+            nn.Conv2d(e * f, e, 3, padding=1, groups=e),
+        )
         self.register_buffer("index", torch.as_tensor(arch["mask_index"], dtype=torch.long))
 
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        x = torch.cat([state, to_grid(action, self.index, self.n_across).unsqueeze(1)], dim=1)
+        a = to_grid(action.to(state.dtype), self.index, self.n_across).unsqueeze(1)
+        if state.is_contiguous(memory_format=torch.channels_last):  # stay channels-last (the faster conv layout)
+            x = torch.cat([state.permute(0, 2, 3, 1), a.permute(0, 2, 3, 1)], dim=3).permute(0, 3, 1, 2)
+        else:
+            x = torch.cat([state, a], dim=1)
         o_t = state[:, 0].flatten(1)[:, self.index]
-        return torch.stack([o_t + m(x).flatten(1)[:, self.index] for m in self.members])
+        y = self.net(x).flatten(2)[:, :, self.index]  # (B, E, n_act)
+        return o_t.unsqueeze(0) + y.transpose(0, 1)
+
+    def _slices(self, e: int) -> list[slice]:
+        f = self.filters
+        return [slice(e * f, (e + 1) * f), slice(e * f, (e + 1) * f), slice(e, e + 1)]
+
+    def member(self, e: int) -> nn.Sequential:
+        """Member e as a separate `_conv_stack` (a copy of its weights)."""
+        c_in = self.net[0].in_channels
+        out = _conv_stack(c_in, self.filters).to(self.net[0].weight.device)
+        with torch.no_grad():
+            for conv, mine, s in zip(out[::2], self.net[::2], self._slices(e)):
+                conv.weight.copy_(mine.weight[s])
+                conv.bias.copy_(mine.bias[s])
+        return out
+
+    def load_members(self, members: list[nn.Sequential]) -> None:
+        """Take the weights of E separate `_conv_stack`s (member e from members[e])."""
+        if len(members) != self.ensemble:
+            raise ValueError(f"{len(members)} members for an ensemble of {self.ensemble}")
+        with torch.no_grad():
+            for e, m in enumerate(members):
+                for conv, mine, s in zip(m[::2], self.net[::2], self._slices(e)):
+                    mine.weight[s].copy_(conv.weight)
+                    mine.bias[s].copy_(conv.bias)
 
 
 def to_grid(values: torch.Tensor, index: torch.Tensor, n_across: int) -> torch.Tensor:

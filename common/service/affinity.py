@@ -1,5 +1,5 @@
-"""CPU placement of a service process: pin it to one core, ask for a real-time scheduling class,
-keep torch to one thread.
+"""CPU placement of a service process: pin it to one core (the actor) or a set of cores (the
+learner), ask for a real-time scheduling class, keep torch to one thread.
 
 Shared by the actor (`po4ao.actor.placement`) and the learner (when it trains on the CPU), so the
 learner never imports the actor.
@@ -65,6 +65,59 @@ def pin_to_cpu(cpu: int | None) -> list[int]:
     return available_cpus()
 
 
+def parse_cpus(spec: int | str | None) -> list[int] | None:
+    """A core set as --cpu writes it: 3, "3", "0-3", "0,2,5" or "0-1,4" -> sorted cores (None: None).
+
+    Raises AffinityError for a malformed or negative spec (not for cores that are absent: `pin_to_cpus`)."""
+    if spec is None:
+        return None
+    if isinstance(spec, bool):
+        raise AffinityError(f"--cpu expects a core number or set (e.g. 1, 0-3, 0,2,5), got {spec!r}")
+    if isinstance(spec, int):
+        if spec < 0:
+            raise AffinityError(f"--cpu expects core numbers >= 0, got {spec}")
+        return [spec]
+    cores: set[int] = set()
+    try:
+        for part in str(spec).replace(" ", "").split(","):
+            lo, sep, hi = part.partition("-")
+            a, b = int(lo), int(hi) if sep else int(lo)
+            if a < 0 or b < a:
+                raise ValueError(part)
+            cores.update(range(a, b + 1))
+    except ValueError:
+        raise AffinityError(f"--cpu expects a core number or set (e.g. 1, 0-3, 0,2,5), got {spec!r}") from None
+    return sorted(cores)
+
+
+def pin_to_cpus(spec: int | str | None) -> list[int]:
+    """Pin this process to the core set `spec` (`parse_cpus`'s forms; None: leave the affinity as it
+    is). Returns the affinity in force afterwards; raises AffinityError, naming the cores that are
+    available, when a core of the set is not one of them."""
+    cpus = parse_cpus(spec)
+    if cpus is None:
+        return available_cpus()
+    if len(cpus) == 1:
+        return pin_to_cpu(cpus[0])
+    avail = available_cpus()
+    missing = [c for c in cpus if c not in avail]
+    if missing:
+        raise AffinityError(f"core(s) {_ranges(missing)} not available to this process (available cores: {_ranges(avail)})")
+    if not hasattr(os, "sched_setaffinity"):  # pragma: no cover - not Linux
+        raise AffinityError("CPU pinning needs os.sched_setaffinity (Linux)")
+    try:
+        os.sched_setaffinity(0, set(cpus))
+    except OSError as exc:
+        raise AffinityError(f"cannot pin to cores {_ranges(cpus)}: {exc} (available cores: {_ranges(avail)})") from exc
+    log.info("pinned to cores %s (of %s)", _ranges(cpus), _ranges(avail))
+    return available_cpus()
+
+
+def describe_cpus(cpus: list[int]) -> str:
+    """'0-3,6' for [0, 1, 2, 3, 6] (how the logs name a core set)."""
+    return _ranges(sorted(cpus))
+
+
 def try_realtime_priority(priority: int = 10) -> bool:
     """Ask for SCHED_FIFO at `priority` (clamped to the allowed range); True if granted.
 
@@ -105,11 +158,11 @@ def lower_this_thread(priority: int) -> None:
         log.info("could not lower the loop thread to SCHED_FIFO %d: %s", priority, exc)
 
 
-def single_torch_thread() -> None:
-    """One intra-op and (where still settable) one inter-op torch thread."""
+def single_torch_thread(threads: int = 1) -> None:
+    """`threads` intra-op (default one) and, where still settable, one inter-op torch thread."""
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
     try:
         torch.set_num_interop_threads(1)
     except RuntimeError:  # already set, or parallel work has started: harmless

@@ -40,7 +40,7 @@ def test_every_option_has_a_docstring_that_is_its_help(cls):
     PlantOptions(standalone=True, frames=500, rt_priority=20, wait_actor=3.5, stats_from=100, out=Path("o"),
                  summary_json=Path("s.json"), telemetry=Path("t.h5"), progress=False),
     ActorOptions(controller="integrator", cpu=1, realtime=False, frames=7, wait_plant=2.0, wait_learner=9.0),
-    LearnerOptions(device="cpu", cpu=0, threads=3, checkpoint=Path("c.ckpt"), checkpoint_every=0.0, max_versions=4),
+    LearnerOptions(device="cpu", cpu="0-1", threads=3, precision="bf16", checkpoint=Path("c.ckpt"), checkpoint_every=0.0, max_versions=4),
     RunOptions(gain_scan=[0.2, 0.5], skip_integrator=True, paced=False, loop="x-1", connect=["tcp/127.0.0.1:1"]),
 ])
 def test_to_argv_round_trips(opts):

@@ -240,6 +240,25 @@ def test_lockstep_answers_every_frame_with_its_own_command(lockstep):
     assert st.state == "stopped" and st.counters["cmd_frames"] == 60 and st.counters["frames"] == 60
 
 
+def test_lockstep_prefetch_gives_the_same_frames(lockstep):
+    """Measuring frame t + 1 while the actor answers frame t (loop delay 2) changes nothing the
+    actor sees or the plant records."""
+    runs, prefetched = [], []
+    for ahead in (False, True):
+        r = Run(lockstep, 40, "o" * 40)
+        r.service.opts.lockstep_prefetch = ahead
+        prefetch = r.stepper.prefetch
+        r.stepper.prefetch = lambda prefetch=prefetch: prefetched.append(prefetch()) or prefetched[-1]
+        runs.append((r, r.run()))
+    (plain, s0), (ahead, s1) = runs
+    assert lockstep.delay == 2 and prefetched == [True] * 40  # only the second run, every frame measured ahead
+    assert [o.frame for o in ahead.actor.obs] == [o.frame for o in plain.actor.obs]
+    for a, b in zip(ahead.actor.obs, plain.actor.obs):
+        np.testing.assert_array_equal(a.obs, b.obs)
+        assert a.residual_nm == b.residual_nm
+    assert s1["residual_nm_rms"] == s0["residual_nm_rms"] and s1["cmd_frames"] == s0["cmd_frames"] == 40
+
+
 def test_lockstep_paced_steps_at_the_loop_rate(make_system):
     r = Run(make_system("tiny", "plant.paced=true"), 40, "o" * 40)
     s = r.run()

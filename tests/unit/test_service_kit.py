@@ -266,7 +266,8 @@ def _start(service) -> tuple[threading.Thread, dict]:
     return t, out
 
 
-def test_actor_integrator_answers_every_frame_and_rejects_bad_obs():
+@pytest.mark.parametrize("spin_wait", ["off", "on"])  # on: the loop polls for the next Obs between frames
+def test_actor_integrator_answers_every_frame_and_rejects_bad_obs(spin_wait):
     from po4ao.actor.service import ActorService
 
     net = FakeNetwork()
@@ -275,7 +276,7 @@ def test_actor_integrator_answers_every_frame_and_rejects_bad_obs():
     n = plant.n_act
     cfg = _cfg()
     with FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP)) as bus:
-        svc = ActorService(cfg, bus, Keys(LOOP), ActorOptions(controller="integrator", frames=30))
+        svc = ActorService(cfg, bus, Keys(LOOP), ActorOptions(controller="integrator", frames=30, spin_wait=spin_wait))
         thread, out = _start(svc)
         assert plant.bus.wait_alive(plant.k.alive_any("actor"), timeout_s=10)
         rng = np.random.default_rng(0)
@@ -304,7 +305,7 @@ def test_actor_integrator_answers_every_frame_and_rejects_bad_obs():
     s = out["summary"]
     assert s["frames"] == 30 and s["rejected_obs"] == 2 and s["rejected_obs_shape"] == 1 and s["rejected_obs_msgpack"] == 1
     assert s["stale_obs"] == 2 and s["plant_restarts"] == 0 and plant.cmds.try_recv() is None
-    assert s["latency_us_p50"] > 0 and s["replay_chunks"] == 0
+    assert s["latency_us_p50"] > 0 and s["replay_chunks"] == 0 and s["spin_wait"] is (spin_wait == "on")
 
 
 def test_actor_answers_only_plant_sessions_and_follows_a_restarted_plant():
