@@ -16,8 +16,8 @@ Every Obs says which command the DM took at the previous step (`applied_command`
 `injection.DropInjector`) discards the actor's command of a scheduled frame as if it were late: the
 frame is held as on a missed realtime tick, in both modes.
 Every Cmd is validated: schema, version, loop, shape, dtype, finite values; then its `session` must
-name a session that holds one of the loop's actor liveliness tokens (`alive/actor/<zid>`); then the
-frame. A rejected one is counted by reason ('publisher' for a foreign session), logged, and never
+name a session that held one of the loop's actor liveliness tokens (`alive/actor/<zid>`) when the
+Cmd arrived (an actor that answers its last frame and exits at once is still obeyed); then the frame. A rejected one is counted by reason ('publisher' for a foreign session), logged, and never
 reaches the DM.
 """
 
@@ -106,6 +106,9 @@ class PlantService:
         self._actor_alive = threading.Event()
         self._actor_zids: set[str] = set()
         """Zenoh sessions holding an actor token of this loop: the only ones whose Cmd is applied."""
+        self._actor_gone: dict[str, int] = {}
+        """Sessions whose actor token went, and when [clock ns]: a Cmd that arrived before (an actor that
+        answered its last frame and exited while the plant measured the next) is still its actor's."""
         self._seq = {"obs": 0, "status": 0, "science": 0}
         self._last_status = -float("inf")
         self.rerun = recorder or Recorder("plant", None)
@@ -138,6 +141,10 @@ class PlantService:
             self._actor_alive.set()
             log.info("actor is alive (%s)", key)
         else:
+            if zid in self._actor_zids:
+                self._actor_gone[zid] = self.clock.perf_counter_ns()
+                while len(self._actor_gone) > 16:  # only the newest departures can still have a Cmd queued
+                    del self._actor_gone[next(iter(self._actor_gone))]
             self._actor_zids.discard(zid)
             if not self._actor_zids:
                 self._actor_alive.clear()
@@ -223,18 +230,19 @@ class PlantService:
                 if remaining <= 0 or self.stop.is_set():
                     return None, None
                 continue
-            cmd = self._valid_cmd(sample.payload, frame)
+            cmd = self._valid_cmd(sample.payload, frame, sample.t_ns)
             if cmd is not None:
                 return cmd, sample.t_ns
 
-    def _valid_cmd(self, payload: bytes, frame: int) -> Cmd | None:
-        """The Cmd in `payload` if it is valid, from the loop's actor and for `frame`; else None (counted)."""
+    def _valid_cmd(self, payload: bytes, frame: int, arrived_ns: int) -> Cmd | None:
+        """The Cmd in `payload` if it is valid, from the loop's actor (a session holding an actor
+        token when the Cmd arrived) and for `frame`; else None (counted)."""
         try:
             cmd = self._cmd_reader.decode(payload)  # into the reader's buffers, valid until the next one
         except MessageError as exc:
             self.counts.rejected_cmds.add(exc.reason, str(exc))
             return None
-        if cmd.session not in self._actor_zids:
+        if cmd.session not in self._actor_zids and not arrived_ns <= self._actor_gone.get(cmd.session, -1):
             # not the loop's actor (another process on the key, a test tool, a stale actor)
             self.counts.rejected_cmds.add("publisher", f"Cmd from session {cmd.session!r} which holds no actor token of loop {self.keys.loop_name}")
             return None

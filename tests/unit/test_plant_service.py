@@ -8,8 +8,9 @@ latency its pattern gives, so lockstep and realtime runs are exact and take no r
 Pattern letters, one per frame: 'o' an answer within the tick (0.3 period after the Obs), 'l' an
 answer 1.5 periods after it (after the tick; realtime: stale in the next frame), 'n' no answer,
 'b' an answer that comes after the tick while the plant is busy (the actor takes 1.5 periods of the
-plant's own time, so the plant finds the command only once its tick has passed), 'x' the actor's
-token goes (no answer from then on).
+plant's own time, so the plant finds the command only once its tick has passed), 'e' an answer
+within the tick after which the actor exits at once (its token goes as soon as the command left),
+'x' the actor's token goes (no answer from then on).
 
 Every run also checks the Obs's applied_* fields against what the stepper applied, frame for frame
 (`_check_applied`), and the fault-injection tests check the plant's injected drops against their
@@ -131,6 +132,13 @@ class FakeActor:
         if what == "b":  # the plant is held up until after its tick, then finds the command
             self.clock.sleep_until(self.clock.perf_counter() + LATE)
             self._pub.put(payload)
+            return
+        if what == "e":  # the last answer, and the actor is gone before the plant reads it
+            def last(payload=payload):
+                self._pub.put(payload)
+                self.token.close()
+                self.token = None
+            self.clock.at(self.clock.perf_counter() + ON_TIME, last)
             return
         latency = self.latency_s.get(frame, ON_TIME if what == "o" else LATE)
         self.clock.at(self.clock.perf_counter() + latency, lambda: self._pub.put(payload))
@@ -257,6 +265,17 @@ def test_lockstep_prefetch_gives_the_same_frames(lockstep):
         np.testing.assert_array_equal(a.obs, b.obs)
         assert a.residual_nm == b.residual_nm
     assert s1["residual_nm_rms"] == s0["residual_nm_rms"] and s1["cmd_frames"] == s0["cmd_frames"] == 40
+
+
+def test_a_command_that_came_before_its_actors_token_went_is_applied(make_system):
+    """An actor that answers its last frame and exits at once: its Cmd arrived while it held its
+    token, the plant reads it after the token went (it was measuring the next frame meanwhile), and
+    applies it. A Cmd of that session that arrives after its token went (a period later: paced) is refused."""
+    r = Run(make_system("tiny", "plant.paced=true"), 6, "ooeooo")
+    r.actor.intruders[3] = [r.actor.cmd(3, session=r.actor.bus.zid)]  # the departed session, after it went
+    s = r.run()
+    assert r.kinds() == "cccsss"
+    assert s["cmd_frames"] == 3 and s["rejected_cmds"] == s["rejected_cmds_publisher"] == 1
 
 
 def test_lockstep_paced_steps_at_the_loop_rate(make_system):
