@@ -11,6 +11,7 @@ import time
 import numpy as np
 
 from po4ao.common.rerun_log import ColumnBuffer, Recorder
+from po4ao.common.service.affinity import background_thread
 
 log = logging.getLogger("po4ao.actor")
 
@@ -52,6 +53,7 @@ class FrameLog:
             self._thread.join(timeout=30)
 
     def _send(self) -> None:
+        background_thread()  # logging must not hold off the frame loop on its core
         while (batch := self._queue.get()) is not None:
             frames, wall, values = batch
             lat = values[:, 0]

@@ -158,6 +158,23 @@ def lower_this_thread(priority: int) -> None:
         log.info("could not lower the loop thread to SCHED_FIFO %d: %s", priority, exc)
 
 
+def background_thread() -> bool:
+    """Move the calling thread (only) off SCHED_FIFO to normal scheduling; True if it was on it.
+
+    Every thread a real-time service starts inherits its SCHED_FIFO priority. A service's background
+    work (building policy weights, encoding replay, status) must never hold off its loop thread on
+    a shared core: at an equal or higher FIFO priority it runs until it blocks, and the loop thread,
+    woken by the next frame, waits behind it. Called first thing by such threads."""
+    if not hasattr(os, "sched_getscheduler") or os.sched_getscheduler(0) != os.SCHED_FIFO:
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError as exc:  # pragma: no cover - lowering is always permitted
+        log.info("could not move a background thread to normal scheduling: %s", exc)
+        return False
+    return True
+
+
 def single_torch_thread(threads: int = 1) -> None:
     """`threads` intra-op (default one) and, where still settable, one inter-op torch thread."""
     import torch

@@ -26,6 +26,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from po4ao.common.service.affinity import background_thread
 from po4ao.common.service.counting import Counters, Rejections, rejections
 from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.messages import MessageError, PolicyHeld, PolicyWeights, decode, encode
@@ -156,9 +157,10 @@ Offer = Callable[[Any, int, int], bool]
 
 
 class PolicyClient:
-    """The actor's end. Weights are decoded and verified on the bus's callback thread and built
-    (`build`: the runner's torch modules and packed buffers) on the client's own builder thread,
-    both off the per-frame path; only the newest waiting version is built (older ones are
+    """The actor's end. Weights are decoded, verified and built (`build`: the runner's torch
+    modules and packed buffers) on the client's own builder thread, at normal scheduling, off the
+    per-frame path (the bus's callback thread only queues the payload: on a real-time actor it
+    runs above the loop thread, and milliseconds of Python there would hold off the next frame); only the newest waiting version is built (older ones are
     superseded; a newer one of another architecture does not hide a good one: the next newest is
     built then). `deliver(offer)`, called by the frame loop between frames, hands the newest built
     policy to the runner, which only keeps a reference until its episode boundary. `held` is the
@@ -172,6 +174,7 @@ class PolicyClient:
         self.held = 0
         """The newest policy version taken (0: none) [-]."""
         self._pending: collections.deque[PolicyWeights] = collections.deque(maxlen=PENDING_WEIGHTS)
+        self._raw: collections.deque[bytes] = collections.deque(maxlen=PENDING_WEIGHTS)  # from the subscription, not decoded yet
         self._ready: tuple[PolicyWeights, Any] | None = None
         self._building = False
         self._cond = threading.Condition()
@@ -192,7 +195,7 @@ class PolicyClient:
         self.answer_held()
         self._builder = threading.Thread(target=self._build_loop, name="policy-builder", daemon=True)
         self._builder.start()
-        self.bus.subscribe_callback(k.policy, lambda sample: self._take(sample.payload, "learner/policy"))
+        self.bus.subscribe_callback(k.policy, lambda sample: self._queue(sample.payload))
         n = sum(self._take(p, "learner/policy/latest") for p in self.bus.get(k.policy_latest, timeout_s=query_timeout_s))
         self.counters.weights_from_query += n
         return n
@@ -200,7 +203,7 @@ class PolicyClient:
     def settle(self, timeout_s: float = 30.0) -> bool:
         """Wait up to `timeout_s` [s] until nothing waits to be built; True if so."""
         with self._cond:
-            return self._cond.wait_for(lambda: not self._pending and not self._building, timeout_s)
+            return self._cond.wait_for(lambda: not self._raw and not self._pending and not self._building, timeout_s)
 
     def close(self) -> None:
         """Stop the builder thread (what it was building is dropped)."""
@@ -234,12 +237,19 @@ class PolicyClient:
             self._log.warning("policy version %d refused by the runner (not newer than %d)", w.policy_version, self.held)
 
     def _build_loop(self) -> None:
+        background_thread()  # below the real-time loop thread on its core: the loop preempts building
         c = self.counters
         while True:
             with self._cond:
-                self._cond.wait_for(lambda: self._pending or self._closed)
+                self._cond.wait_for(lambda: self._raw or self._pending or self._closed)
                 if self._closed:
                     return
+                raw = list(self._raw)
+                self._raw.clear()
+                self._building = True
+            for payload in raw:
+                self._take(payload, "learner/policy")
+            with self._cond:
                 waiting = sorted(self._pending, key=lambda w: w.policy_version, reverse=True)
                 self._pending.clear()
                 held, ready = self.held, self._ready[0].policy_version if self._ready else 0
@@ -279,6 +289,14 @@ class PolicyClient:
                 self._log.warning("policy version %d refused (not newer than %d)", w.policy_version, held)
             else:
                 self.counters.weights_superseded += 1
+
+    def _queue(self, payload: bytes) -> None:
+        """The subscription's callback: queue the payload for the builder thread (microseconds)."""
+        with self._cond:
+            if len(self._raw) == self._raw.maxlen:
+                self.counters.weights_superseded += 1  # the oldest waiting one is dropped: newer ones came since
+            self._raw.append(payload)
+            self._cond.notify_all()
 
     def _take(self, payload: bytes, source: str) -> bool:
         try:

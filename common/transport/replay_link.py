@@ -27,6 +27,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from po4ao.common.service.affinity import background_thread
 from po4ao.common.service.counting import Counters, Rejections, merged, rejections
 from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.messages import MessageError, ReplayChunk, ReplayHead, decode, encode
@@ -113,6 +114,7 @@ class ReplaySender:
         return merged(self.counters.status(), {"replay_queued": self._queue.qsize()})
 
     def _send(self, pub) -> None:
+        background_thread()  # encoding a chunk must not hold off a real-time loop on its core
         c = self.counters
         while (chunk := self._queue.get()) is not None:
             chunk.loop, chunk.session, chunk.seq = self.keys.loop_name, self.bus.zid, self._seq

@@ -11,6 +11,7 @@ import threading
 import time
 from typing import Any, Callable
 
+from po4ao.common.service.affinity import background_thread
 from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.messages import MessageError, Status, decode, encode
 
@@ -53,6 +54,7 @@ class StatusPublisher:
             self._seq += 1
 
     def _run(self) -> None:
+        background_thread()  # a status must not hold off a real-time loop on its core
         while not self._stop.wait(self.period_s):
             try:
                 self.publish()

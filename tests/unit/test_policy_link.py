@@ -120,3 +120,49 @@ def test_the_publisher_answers_latest_and_numbers_after_the_newest_version_on_th
         client.deliver(runner.offer_policy)
         assert second.newest_on_loop() == 9
         client.close()
+
+
+def test_a_real_time_actor_decodes_and_builds_weights_below_its_loop_thread():
+    """Started from a SCHED_FIFO thread (the actor's loop), the client's callback only queues the
+    payload; decoding and building run on the builder thread at normal scheduling, where the loop
+    thread preempts them."""
+    import os
+    import threading
+
+    import pytest
+
+    net, k = FakeNetwork(), Keys(LOOP)
+    seen: dict[str, object] = {}
+
+    def build(arch, tensors):
+        seen["policy"] = os.sched_getscheduler(0), threading.current_thread().name
+        return ("built", int(tensors["w"][0]))
+
+    def run_as_realtime_loop() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        except (AttributeError, OSError) as exc:
+            seen["skip"] = str(exc)
+            return
+        with FakeBus(net, role="learner", cfg=BusConfig(loop=LOOP)) as lr, \
+                FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP)) as actor:
+            PolicyPublisher(lr, k).start()
+            client = PolicyClient(actor, k, build=build)
+            real_take = client._take
+            client._take = lambda payload, source: (seen.setdefault("decode", (os.sched_getscheduler(0), source)),
+                                                    real_take(payload, source))[1]
+            client.start(query_timeout_s=0.2)
+            seen["loop"] = os.sched_getscheduler(0)
+            lr.publisher(k.policy, kind="reliable").put(m.encode(m.PolicyWeights(
+                loop=LOOP, policy_version=1, arch=ARCH, tensors=_tensors(1), trained_on_episode=10)))
+            _until(lambda: client.counters.weights_built == 1)
+            client.close()
+
+    t = threading.Thread(target=run_as_realtime_loop)
+    t.start()
+    t.join(30)
+    if "skip" in seen:
+        pytest.skip(f"SCHED_FIFO not permitted here: {seen['skip']}")
+    assert seen["loop"] == os.SCHED_FIFO
+    assert seen["decode"] == (os.SCHED_OTHER, "learner/policy")
+    assert seen["policy"] == (os.SCHED_OTHER, "policy-builder")
