@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-CONTROLLERS = ("po4ao", "integrator")
+CONTROLLERS = ("po4ao", "integrator", "modal-gains", "predictive")
 """Values of --controller."""
 INFERENCE = ("auto", "compiled", "python", "reference")
 """Values of --inference (po4ao.actor.inference)."""
@@ -22,7 +22,7 @@ class ActorOptions:
     """The controller in the loop, on one pinned core."""
 
     controller: str = field(default="po4ao", metadata={"choices": CONTROLLERS})
-    """po4ao: warm-up, then the learned policy; integrator: the plain leaky integrator forever (control.gain, control.leak), no learning."""
+    """po4ao: warm-up, then the learned policy; integrator: the plain leaky integrator forever (control.gain, control.leak), no learning; modal-gains: the integrator with one gain per KL mode, tuned from the loop's telemetry ([modal_gains]); predictive: a least-squares predictor of the pseudo-open-loop modes, refitted from telemetry ([predictive])."""
     cpu: int | None = None
     """Pin the actor to this core (sched_setaffinity)."""
     realtime: bool = True

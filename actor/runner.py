@@ -1,12 +1,15 @@
-"""The `Runner` protocol: what the actor's frame loop drives, and the two controllers behind it.
+"""The `Runner` protocol: what the actor's frame loop drives, and the controllers behind it.
 
 - `po4ao.actor.episodes.EpisodeRunner` (`--controller po4ao`): warm-up (integrator + exploration
   noise), then the learned policy, with the divergence guard; one ReplayChunk per episode;
 - `IntegratorRunner` (`--controller integrator`): the plain leaky integrator forever, the plant's
   internal law (`po4ao.common.control.integrator`), no learning and no replay. It is the reference
-  of the bus-vs-internal equivalence test.
+  of the bus-vs-internal equivalence test;
+- `po4ao.actor.modal_gains.ModalGainsRunner` (`--controller modal-gains`) and
+  `po4ao.actor.predictive.PredictiveRunner` (`--controller predictive`): the linear baselines of the
+  controller benchmark, tuned or fitted from the loop's own telemetry; no replay either.
 
-Both implement every member, so the frame loop never asks what a runner can do.
+All implement every member, so the frame loop never asks what a runner can do.
 """
 
 from __future__ import annotations
@@ -44,11 +47,12 @@ class Runner(Protocol):
 
     @property
     def phase(self) -> str:
-        """'warmup', 'policy' or 'integrator'."""
+        """po4ao: 'warmup' or 'policy'; 'integrator'; modal-gains: 'tuning', then 'modal-gains';
+        predictive: 'integrator' until the first fit, then 'predictive'."""
 
     @property
     def controller(self) -> str:
-        """The law that answers the next frame: 'integrator' or 'po4ao'."""
+        """The law that answers the next frame: 'integrator', 'po4ao', 'modal-gains' or 'predictive'."""
 
     @property
     def policy_version(self) -> int:
@@ -147,6 +151,14 @@ def make_runner(controller: str, cfg: config_mod.Config, mask: np.ndarray, modal
         from .episodes import EpisodeRunner  # torch: only for the learned controller
 
         return EpisodeRunner(cfg, mask, modal_basis, n_controlled, path=path)
+    if controller == "modal-gains":
+        from .modal_gains import ModalGainsRunner
+
+        return ModalGainsRunner(cfg, mask, modal_basis, n_controlled)
+    if controller == "predictive":
+        from .predictive import PredictiveRunner
+
+        return PredictiveRunner(cfg, mask, modal_basis, n_controlled)
     raise ValueError(f"unknown controller {controller!r}; expected one of {', '.join(CONTROLLERS)}")
 
 

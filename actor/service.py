@@ -77,7 +77,7 @@ class ActorService:
                  placement: dict | None = None, recorder: Recorder | None = None):
         self.cfg, self.bus, self.keys, self.opts = cfg, bus, keys, opts
         self.stop = stop or threading.Event()
-        self.learning = opts.controller != "integrator"
+        self.learning = opts.controller == "po4ao"
         """po4ao: replay is shipped and weights are taken; the integrator does neither."""
         path = None
         if self.learning and runner_factory is None:

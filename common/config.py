@@ -158,6 +158,52 @@ class ControlConfig:
 
 
 @dataclass
+class ModalGainsConfig:
+    """The optimised-modal-gain integrator (`--controller modal-gains`): one gain per KL mode, tuned from the running loop's telemetry."""
+
+    tuning_episodes: int = 2
+    """Episodes run at control.gain on every mode while the tuner collects modal residuals [episodes]."""
+    retune_episodes: int = 0
+    """Tune again every this many episodes from the telemetry under the current gains (0: tune once) [episodes]."""
+    gain_min: float = 0.02
+    """Smallest gain of the search grid [-]."""
+    gain_max: float = 1.0
+    """Largest gain of the search grid, before the stability cap [-]."""
+    gain_steps: int = 50
+    """Gains in the search grid, evenly spaced from gain_min to the cap [-]."""
+    gain_margin: float = 1.5
+    """Gain margin kept to the loop's stability limit (delay, leak): the grid stops at limit / gain_margin [-]."""
+    psd_segment: int = 256
+    """Welch segment of the modal PSDs: frequency resolution loop.loop_hz / psd_segment [frames]."""
+    noise_band: float = 0.2
+    """Top fraction of the band below Nyquist whose mean open-loop PSD is each mode's white-noise level [-]."""
+
+
+@dataclass
+class PredictiveConfig:
+    """The data-driven linear predictive controller (`--controller predictive`): a regularised least-squares predictor of the pseudo-open-loop modes."""
+
+    fit_episodes: int = 2
+    """Episodes run as the integrator at control.gain before the first fit [episodes]."""
+    refit_episodes: int = 1
+    """Fit again every this many episodes, from the newest telemetry (0: fit once) [episodes]."""
+    history: int = 4
+    """Past pseudo-open-loop frames n the predictor regresses on [frames]."""
+    regressor: str = "eof"
+    """'eof': one spatio-temporal filter over all controlled modes; 'modal': one n-tap filter per mode."""
+    window_frames: int = 4000
+    """Newest frames of telemetry each fit uses (only runs of consecutive frames the DM took as answered) [frames]."""
+    regularisation: list[float] = field(default_factory=lambda: [1e-4, 1e-3, 1e-2, 1e-1, 1.0])
+    """Candidate Tikhonov weights lambda relative to the mean (unit-scaled) feature power; several: chosen per mode on the held-out split [-]."""
+    holdout_fraction: float = 0.25
+    """Newest fraction of a fit's samples held out to choose lambda [-]."""
+    gain: float = 1.0
+    """Predictor gain g_p of v_t = leak v_(t-1) - g_p (w_hat_(t+d) + v_(t-1)) in the controlled modes (1: dead-beat) [-]."""
+    min_response: float = 0.6
+    """Lowest sensor response (optical gain) the loop must stay stable at: lambda is raised until it does (0: no check) [-]."""
+
+
+@dataclass
 class ScienceConfig:
     """The near-infrared science camera (CRED2)."""
 
@@ -253,6 +299,8 @@ class Config:
     vibration: VibrationConfig = field(default_factory=VibrationConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
+    modal_gains: ModalGainsConfig = field(default_factory=ModalGainsConfig)
+    predictive: PredictiveConfig = field(default_factory=PredictiveConfig)
     science: ScienceConfig = field(default_factory=ScienceConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)
     po4ao: PO4AOConfig = field(default_factory=PO4AOConfig)
@@ -293,6 +341,22 @@ class Config:
             raise ConfigError(f"po4ao.episode_frames ({p.episode_frames}) must hold a training window of history + 2 = {p.history + 2} frames")
         if p.warmup_episodes < 1 or p.history < 1 or p.horizon < 1 or p.ensemble < 1 or p.filters < 1:
             raise ConfigError("po4ao: warmup_episodes, history, horizon, ensemble and filters must be >= 1")
+        q = self.predictive  # the predictive controller's fields
+        if q.history < 1 or q.fit_episodes < 1 or q.refit_episodes < 0:
+            raise ConfigError("predictive: history and fit_episodes must be >= 1, refit_episodes >= 0")
+        if q.regressor not in ("eof", "modal"):
+            raise ConfigError(f"predictive.regressor must be 'eof' or 'modal', not {q.regressor!r}")
+        if q.window_frames < 2 * (q.history + self.loop.delay_frames) or not 0.0 <= q.holdout_fraction < 1.0:
+            raise ConfigError("predictive: window_frames must hold 2 (history + loop.delay_frames) frames; holdout_fraction in [0, 1)")
+        if not q.regularisation or min(q.regularisation) <= 0.0 or not 0.0 < q.gain <= 1.5 or not 0.0 <= q.min_response < 1.0:
+            raise ConfigError("predictive: regularisation needs one or more weights > 0; gain in (0, 1.5]; min_response in [0, 1)")
+        mg = self.modal_gains  # the optimised-modal-gain integrator
+        if mg.tuning_episodes < 1 or mg.retune_episodes < 0:
+            raise ConfigError("modal_gains: tuning_episodes must be >= 1 and retune_episodes >= 0")
+        if not 0.0 <= mg.gain_min < mg.gain_max or mg.gain_steps < 2 or mg.gain_margin < 1.0:
+            raise ConfigError("modal_gains: need 0 <= gain_min < gain_max, gain_steps >= 2 and gain_margin >= 1")
+        if mg.psd_segment < 16 or not 0.0 < mg.noise_band < 1.0:
+            raise ConfigError("modal_gains: need psd_segment >= 16 frames and 0 < noise_band < 1")
         return self
 
 

@@ -24,7 +24,7 @@ from po4ao.common.rerun_log import Fleet, parse_target
 
 from .children import ChildFailed, Children
 from .launch import Watch, core_plan, start_services
-from po4ao.actor.options import ActorOptions
+from po4ao.actor.options import CONTROLLERS, ActorOptions
 from po4ao.common.service.options import add_options, options_from_args
 from po4ao.learner.options import LearnerOptions
 from po4ao.plant.options import PlantOptions
@@ -36,8 +36,8 @@ log = logging.getLogger("po4ao.compose")
 class UpOptions:
     """`po4ao up`: the three services on loopback, until stopped."""
 
-    controller: str = field(default="po4ao", metadata={"choices": ("po4ao", "integrator")})
-    """Controller in the loop: po4ao (warm-up, then the learned policy) or integrator (no learner)."""
+    controller: str = field(default="po4ao", metadata={"choices": CONTROLLERS})
+    """Controller in the loop: po4ao (warm-up, then the learned policy, with a learner); integrator, modal-gains or predictive (no learner)."""
     loop: str = "papyrus"
     """Loop name (keys under po4ao/<loop>/)."""
     listen: str = DEFAULT_ENDPOINT
