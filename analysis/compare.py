@@ -1,14 +1,15 @@
 """Compare controllers that ran on the same turbulence: the summary numbers of an experiment.
 
-Labels: "integrator" (the reference, gain 0.4), "integrator-gX.XX" (a gain scan), "po4ao" (the
-candidate). Any subset may be present; comparisons that need an absent label are None.
+Labels: "integrator" (the reference, gain 0.4), "integrator-gX.XX" (a gain scan), "modal-gains" and
+"predictive" (the other linear controllers), "po4ao" (the candidate). Any subset may be present;
+comparisons that need an absent label are None.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -29,15 +30,32 @@ OPEN_LOOP_ATOL_NM = 1e-2
 """Tolerance on the open-loop series of two runs of the same turbulence [-], [nm] (float32 written)."""
 
 
+LINEAR_CONTROLLERS = ("modal-gains", "predictive")
+"""Labels of the linear controllers besides the integrator family, in table order."""
+
+
 def is_integrator(label: str) -> bool:
     """A label of the integrator family ("integrator", "integrator-g0.60", ...)."""
     return label == "integrator" or label.startswith("integrator-")
 
 
+def is_linear(label: str) -> bool:
+    """A label of a linear controller: the integrator family, "modal-gains" or "predictive"."""
+    return is_integrator(label) or label in LINEAR_CONTROLLERS
+
+
+def best_of(residual_nm: Mapping[str, float | None], which: Callable[[str], bool]) -> str | None:
+    """The label with the lowest residual among those `which` accepts (None: no such label with a residual)."""
+    found = {k: r for k, r in residual_nm.items() if which(k) and r is not None and math.isfinite(r)}
+    return min(found, key=found.get) if found else None
+
+
 def table_order(runs: dict[str, Telemetry], reference: str, candidate: str) -> dict[str, Telemetry]:
-    """Candidate first, then the reference, then the scan, then anything else (the paper's table order)."""
-    def rank(k: str) -> tuple[int, str]:
-        return (0 if k == candidate else 1 if k == reference else 2 if is_integrator(k) else 3, k)
+    """Candidate first, then the reference, then the scan, then the other linear controllers, then
+    anything else (the paper's table order)."""
+    def rank(k: str) -> tuple[int, int, str]:
+        group = 0 if k == candidate else 1 if k == reference else 2 if is_integrator(k) else 3 if k in LINEAR_CONTROLLERS else 4
+        return group, LINEAR_CONTROLLERS.index(k) if group == 3 else 0, k
     return {k: runs[k] for k in sorted(runs, key=rank)}
 
 
@@ -100,7 +118,9 @@ def compare(telemetry: Mapping[str, str | Path | Telemetry], reference: str = "i
         candidate peak), variance_ratio (candidate / reference residual variance), gap_closed
         (share of the reference-to-oracle residual variance the candidate removes); best_integrator
         (lowest residual among integrator labels, only when a gain scan exists, else None) and
-        gap_closed_vs_best. Comparisons whose labels are absent are None.
+        gap_closed_vs_best; best_linear (lowest residual among the linear labels, `is_linear`, when
+        any is there besides the reference, else None), variance_ratio_vs_best_linear and
+        gap_closed_vs_best_linear. Comparisons whose labels are absent are None.
     """
     runs = load_all(telemetry)
     if not runs:
@@ -120,6 +140,8 @@ def compare(telemetry: Mapping[str, str | Path | Telemetry], reference: str = "i
 
     scan = [k for k in per if is_integrator(k) and k != reference]
     best = min((k for k in per if is_integrator(k)), key=lambda k: per[k]["residual_nm_rms"]) if scan else None
+    residual = {k: m["residual_nm_rms"] for k, m in per.items()}
+    linear = best_of(residual, is_linear) if any(is_linear(k) and k != reference for k in per) else None
     out: dict[str, Any] = {
         "scenario": first.scenario,
         "seed": first.seed,
@@ -140,6 +162,11 @@ def compare(telemetry: Mapping[str, str | Path | Telemetry], reference: str = "i
         "best_integrator": best,
         "gap_closed_vs_best": (metrics.gap_closed(cand["residual_nm_rms"], per[best]["residual_nm_rms"], oracle)
                                if cand and best else None),
+        "best_linear": linear,
+        "variance_ratio_vs_best_linear": (ratio(cand["residual_nm_rms"] ** 2, per[linear]["residual_nm_rms"] ** 2)
+                                          if cand and linear else None),
+        "gap_closed_vs_best_linear": (metrics.gap_closed(cand["residual_nm_rms"], per[linear]["residual_nm_rms"], oracle)
+                                      if cand and linear else None),
     }
     return jsonable(out)
 

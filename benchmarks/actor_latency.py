@@ -98,18 +98,23 @@ class _DM:
         self.frame += 1
 
 
-def variants(n_across: int) -> list[tuple[str, str, str]]:
-    """(path, precision, why skipped or "") in table order."""
+PATHS = ("reference", "python", "compiled")
+
+
+def variants(n_across: int, paths: tuple[str, ...] = PATHS, precisions: tuple[str, ...] = ("fp32", "bf16")
+             ) -> list[tuple[str, str, str]]:
+    """(path, precision, why skipped or "") in table order, for the paths and precisions asked."""
     slow = f"skipped: n_across >= {SKIP_SLOW_AT}" if n_across >= SKIP_SLOW_AT else ""
     out = [("reference", "fp32", slow), ("python", "fp32", slow)]
     built, why = kernels.load()
     out.append(("compiled", "fp32", "" if built else f"skipped: {why}"))
     if native_bf16():
         out.append(("compiled", "bf16", "" if built else f"skipped: {why}"))
-    return out
+    return [v for v in out if v[0] in paths and v[1] in precisions]
 
 
-def measure(history: int, filters: int, n_across: int, frames: int, rng: np.random.Generator) -> list[dict]:
+def measure(history: int, filters: int, n_across: int, frames: int, rng: np.random.Generator,
+            paths: tuple[str, ...] = PATHS, precisions: tuple[str, ...] = ("fp32", "bf16")) -> list[dict]:
     n_valid, n_controlled = dm_size(n_across)
     mask = DMGeometry(n_across, n_valid).mask
     basis = orthonormal_basis(n_valid, n_controlled, rng).astype(np.float32)
@@ -122,7 +127,7 @@ def measure(history: int, filters: int, n_across: int, frames: int, rng: np.rand
     tensors = policy_tensors(policy.eval())
     base = {"history": history, "filters": filters, "n_across": n_across, "n_act": n_valid, "n_modes": n_controlled}
     runs = []
-    for path, precision, skipped in variants(n_across):
+    for path, precision, skipped in variants(n_across, paths, precisions):
         rec = dict(base, path=path, precision=precision)
         if skipped:
             runs.append((rec | {"skipped": skipped}, None, None, None))
@@ -218,6 +223,11 @@ def main() -> None:
     p.add_argument("--n-across", type=int, default=17, help="DM actuators across (17 PAPYRUS, 40 SPHERE-like, 64, 128)")
     p.add_argument("--cpu", type=int, default=None, help="core to pin to (default: the last available)")
     p.add_argument("--json", type=Path, default=None, help="write the records here")
+    p.add_argument("--paths", nargs="+", choices=PATHS, default=list(PATHS),
+                   help="the paths to run, interleaved (without the reference: no max rel err; the reference and "
+                        "python paths' work between frames evicts the compiled path's data from the caches)")
+    p.add_argument("--precisions", nargs="+", choices=("fp32", "bf16"), default=["fp32", "bf16"],
+                   help="the precisions to run (one alone: act and its layer-2 product interleaved with nothing else)")
     args = p.parse_args()
     cpu = args.cpu if args.cpu is not None else available_cpus()[-1]
     placed = place_actor(cpu)
@@ -239,7 +249,7 @@ def main() -> None:
     records = []
     for k in args.history:
         for f in args.filters:
-            for r in measure(k, f, args.n_across, args.frames, rng):
+            for r in measure(k, f, args.n_across, args.frames, rng, tuple(args.paths), tuple(args.precisions)):
                 records.append(r)
                 if "skipped" in r:
                     print(f"| {k} | {f} | {r['path']} | {r['precision']} | {r['skipped']} | | | | | | | | |", flush=True)

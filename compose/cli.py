@@ -13,6 +13,7 @@ SERVICES = {
 }
 COMMANDS = {
     "run": ("po4ao.compose.run", "the paper's comparison in one command: integrator vs PO4AO on identical turbulence, then the report"),
+    "bench": ("po4ao.compose.bench", "the controller benchmark: integrator, best gain, modal gains, predictive and PO4AO on every scenario and seed, then the tables"),
     "up": ("po4ao.compose.up", "start plant, actor and learner for live use; Ctrl-C stops them"),
     "analyze": ("po4ao.analysis.analyze", "the paper's telemetry analyses of a run folder (figures + JSON)"),
 }

@@ -4,7 +4,9 @@ For each controller, a fresh plant, actor (and, for PO4AO, learner) run as separ
 free loopback port under the run's own loop name, on identical turbulence: the same config and seed,
 the same frames. The integrator runs at `reference_gain` (and, with --gain-scan, at each scan gain);
 PO4AO runs its warm-up, pre-training and training, then the evaluation frames with the policy still
-adapting. Every controller is judged on the same evaluation window: the last `eval_frames` frames.
+adapting; any other actor controller (--controllers: modal-gains, predictive) runs as the integrator
+does, its own tuning inside its frames. Every controller is judged on the same evaluation window: the
+last `eval_frames` frames.
 
 The run folder:
     config.toml            the effective config every service ran
@@ -30,13 +32,14 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from po4ao.common.service import cli
 from po4ao.common import config as config_mod
 from po4ao.common.rerun_log import Fleet, RerunTarget, parse_target
 
-from po4ao.actor.options import ActorOptions
+from po4ao.actor.options import CONTROLLERS, ActorOptions
 from po4ao.common.service.options import add_options, options_from_args
 from po4ao.learner.options import LearnerOptions
 from po4ao.plant.options import PlantOptions
@@ -62,6 +65,8 @@ class RunOptions:
     """Gain of the reference integrator (the paper's on-sky setting) [-]."""
     gain_scan: list[float] = field(default_factory=list)
     """Extra integrator gains to run, besides the reference (--gain-scan alone: 0.2 0.3 0.5 0.6 0.7 0.8) [-]."""
+    controllers: list[str] = field(default_factory=list)
+    """Actor controllers to run, in this order (integrator: with its gain scan; modal-gains, predictive, po4ao); default: integrator, po4ao."""
     skip_integrator: bool = False
     """Run PO4AO only (no comparison in the report)."""
     skip_po4ao: bool = False
@@ -87,7 +92,14 @@ class Phase:
 
     label: str
     controller: str
+    """The actor's --controller."""
     gain: float
+    """control.gain: the integrator's gain, the starting gain of modal-gains and predictive [-]."""
+
+    @property
+    def learns(self) -> bool:
+        """With a learner (PO4AO): its loop is paced to loop_hz, its actor waits for the learner."""
+        return self.controller == "po4ao"
 
 
 def plan_frames(cfg: config_mod.Config, opts: RunOptions) -> tuple[int, int]:
@@ -98,21 +110,35 @@ def plan_frames(cfg: config_mod.Config, opts: RunOptions) -> tuple[int, int]:
 
 
 def phases(opts: RunOptions) -> list[Phase]:
+    """The controllers' runs, in order: each of `opts.controllers` once (default: integrator, po4ao),
+    less the skipped ones; the gain scan right after the integrator. Each is labelled by its
+    controller's name ("integrator-gX.XX" for a scan gain). Raises ValueError for an unknown controller."""
     out = []
-    if not opts.skip_integrator:
-        out.append(Phase(INTEGRATOR, "integrator", opts.reference_gain))
-        out += [Phase(f"{INTEGRATOR}-g{g:.2f}", "integrator", g) for g in opts.gain_scan if abs(g - opts.reference_gain) > 1e-9]
-    if not opts.skip_po4ao:
-        out.append(Phase(PO4AO, "po4ao", opts.reference_gain))
+    for name in dict.fromkeys(opts.controllers or [INTEGRATOR, PO4AO]):
+        if name not in CONTROLLERS:
+            raise ValueError(f"unknown controller {name!r}; expected one of {', '.join(CONTROLLERS)}")
+        if (name == INTEGRATOR and opts.skip_integrator) or (name == PO4AO and opts.skip_po4ao):
+            continue
+        out.append(Phase(name, name, opts.reference_gain))
+        if name == INTEGRATOR:
+            out += [Phase(f"{INTEGRATOR}-g{g:.2f}", "integrator", g) for g in opts.gain_scan if abs(g - opts.reference_gain) > 1e-9]
     return out
 
 
 class Experiment:
-    """Runs the phases one after the other, then the analysis."""
+    """Runs the phases one after the other, then the analysis.
+
+    `on_frames(label, frames, text)` (optional) hears of each phase's progress: the frames run since
+    the last call and the progress bar's text. `keep` {label: that phase's record in an earlier
+    run.json of this folder} names phases already run to the end on this config: they are not run
+    again, their telemetry enters the analysis as it is (`po4ao bench` resuming)."""
 
     def __init__(self, cfg: config_mod.Config, opts: RunOptions, out: Path, progress: bool = True, argv: list[str] | None = None,
-                 rerun: RerunTarget | None = None):
+                 rerun: RerunTarget | None = None, on_frames: Callable[[str, int, str], None] | None = None,
+                 keep: Mapping[str, dict[str, Any]] | None = None):
         self.cfg = cfg
+        self.on_frames = on_frames
+        self.keep = dict(keep or {})
         self.opts = opts
         self.out = out
         self.progress = progress
@@ -143,8 +169,9 @@ class Experiment:
         ep = plant_endpoint()
         connect = [ep, *self.opts.connect]
         # PO4AO's loop is paced to loop_hz: the learner then gets the training time per frame it would
-        # have on sky. The integrators learn nothing and run as fast as lockstep goes.
-        sets = [f"control.gain={ph.gain}", f"plant.paced={'true' if ph.controller == 'po4ao' and self.opts.paced else 'false'}"]
+        # have on sky. The linear controllers have no learner (their tuning is in the actor's step)
+        # and run as fast as lockstep goes.
+        sets = [f"control.gain={ph.gain}", f"plant.paced={'true' if ph.learns and self.opts.paced else 'false'}"]
         rec: dict[str, Any] = {"controller": ph.controller, "gain": ph.gain, "endpoint": ep, "children": {}}
         self.record["phases"][ph.label] = rec
         with Children() as children, Watch(loop, connect) as watch:
@@ -155,11 +182,11 @@ class Experiment:
                 plant=PlantOptions(frames=self.frames, stats_from=self.eval_from, wait_actor=self.opts.start_timeout_s,
                                    telemetry=self.telemetry_path(ph.label), summary_json=svc / f"plant-{ph.label}.json"),
                 actor=ActorOptions(controller=ph.controller, wait_plant=self.opts.start_timeout_s,
-                                   wait_learner=self.opts.start_timeout_s if ph.controller == "po4ao" else 0.0,
+                                   wait_learner=self.opts.start_timeout_s if ph.learns else 0.0,
                                    summary_json=svc / f"actor-{ph.label}.json"),
                 learner=LearnerOptions(device=self.opts.learner_device, wait_plant=self.opts.start_timeout_s,
                                        summary_json=svc / f"learner-{ph.label}.json",
-                                       checkpoint=svc / f"learner-{ph.label}.ckpt") if ph.controller == "po4ao" else None,
+                                       checkpoint=svc / f"learner-{ph.label}.ckpt") if ph.learns else None,
                 rerun=lambda service: self.fleet.argv(service, ph.label))
             plant = children.running[0]
             rec["children"] = {c.name: {"pid": c.pid, "argv": c.argv} for c in children.running}
@@ -186,15 +213,26 @@ class Experiment:
 
         with tqdm(total=self.frames, desc=ph.label, unit="frame", disable=not self.progress, mininterval=0.5,
                   dynamic_ncols=True) as bar:
+            done = 0
             while plant.poll() is None:
                 if self.stop.wait(0.25):
                     return
                 children.check(f"during the {ph.label} run", allow=(plant,))
-                frames = int(watch.counter("plant", "frames"))
-                bar.update(max(0, frames - bar.n))
-                bar.set_postfix_str(self._phase_text(ph, watch, frames), refresh=False)
+                frames = min(int(watch.counter("plant", "frames")), self.frames)
+                text = self._phase_text(ph, watch, frames)
+                done = self._advance(bar, ph, done, frames, text)
+                bar.set_postfix_str(text, refresh=False)
             children.check(f"during the {ph.label} run", allow=(plant,))
-            bar.update(self.frames - bar.n)
+            self._advance(bar, ph, done, self.frames, "done")
+
+    def _advance(self, bar: Any, ph: Phase, done: int, frames: int, text: str) -> int:
+        """The bar and `on_frames` from `done` to `frames` frames of the phase; returns the new count.
+        (Counted here: a disabled tqdm bar does not count.)"""
+        if frames > done:
+            bar.update(frames - done)
+            if self.on_frames is not None:
+                self.on_frames(ph.label, frames - done, text)
+        return max(done, frames)
 
     def _phase_text(self, ph: Phase, watch: Watch, frames: int) -> str:
         parts = []
@@ -203,10 +241,10 @@ class Experiment:
         actor = watch.latest("actor")
         if actor is not None:
             parts.append(actor.state)
-            if ph.controller == "po4ao":
+            if ph.learns:
                 parts.append(f"policy v{int(actor.counters.get('policy_version', 0))}")
         learner = watch.latest("learner")
-        if learner is not None and ph.controller == "po4ao":
+        if learner is not None and ph.learns:
             parts.append(f"learner {learner.state}")
         plant = watch.latest("plant")
         if plant is not None:
@@ -221,6 +259,11 @@ class Experiment:
         self.fleet = Fleet(self.rerun, [ph.label for ph in phases(self.opts)])
         try:
             for ph in phases(self.opts):
+                if ph.label in self.keep:
+                    self.record["phases"][ph.label] = self.keep[ph.label]
+                    self._write_record()
+                    log.info("%s: run to the end before (%s), not run again", ph.label, self.telemetry_path(ph.label))
+                    continue
                 self.run_phase(ph)
                 if self.stop.is_set():
                     return None
@@ -277,9 +320,11 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=cli.config_epilog(),
     )
     cli.add_config_args(p)
-    add_options(p, RunOptions, skip=("gain_scan",))
+    add_options(p, RunOptions, skip=("gain_scan", "controllers"))
     p.add_argument("--gain-scan", nargs="*", type=float, default=None, metavar="GAIN",
                    help=config_mod.field_docs(RunOptions)["gain_scan"])
+    p.add_argument("--controllers", nargs="+", choices=CONTROLLERS, default=None, metavar="NAME",
+                   help=config_mod.field_docs(RunOptions)["controllers"] + f" Choices: {', '.join(CONTROLLERS)}.")
     p.add_argument("--out", type=Path, default=None, metavar="DIR", help="run folder (default: runs/<scenario>-<date>-<time>)")
     p.add_argument("--rerun", nargs="+", default=None, metavar="MODE",
                    help="the services' rerun recording: save [PATH.rrd] (default: recording.rrd in the run folder), "
@@ -298,7 +343,9 @@ def main(argv: list[str] | None = None) -> int:
     opts = options_from_args(args, RunOptions)
     if args.gain_scan is not None:
         opts.gain_scan = list(args.gain_scan) or list(DEFAULT_SCAN)
-    if opts.skip_integrator and opts.skip_po4ao:
+    if args.controllers:
+        opts.controllers = list(args.controllers)
+    if not phases(opts):
         print("po4ao run: --skip-integrator and --skip-po4ao leave nothing to run", file=sys.stderr)
         return 2
     if opts.loop:
@@ -354,4 +401,4 @@ def format_summary(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["RunOptions", "Experiment", "build_parser", "main", "plan_frames", "phases"]
+__all__ = ["DEFAULT_SCAN", "INTEGRATOR", "PO4AO", "Phase", "RunOptions", "Experiment", "build_parser", "main", "plan_frames", "phases"]

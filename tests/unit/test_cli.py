@@ -23,13 +23,13 @@ def test_every_command_has_help(script):
         assert "atmosphere.seeing_arcsec" in out.stdout  # the config keys and their docs are the epilog
 
 
-@pytest.mark.parametrize("command", ["run", "up"])
+@pytest.mark.parametrize("command", ["run", "up", "bench"])
 def test_supervisor_commands_document_every_option(command):
-    from po4ao.compose import run, up
+    from po4ao.compose import bench, run, up
 
     out = subprocess.run([str(BIN / "po4ao"), command, "--help"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.startswith(f"usage: po4ao {command}")
-    cls = {"run": run.RunOptions, "up": up.UpOptions}[command]
+    cls = {"run": run.RunOptions, "up": up.UpOptions, "bench": bench.BenchOptions}[command]
     docs = config.field_docs(cls)
     flat = " ".join(out.stdout.split())
     for name, doc in docs.items():  # every option, with its docstring as the help

@@ -1,0 +1,343 @@
+"""`po4ao bench`: the controller benchmark, every controller on every scenario and seed.
+
+Each scenario x plant seed (plant.seed = 1..N) is one `po4ao run`-style run folder inside the bench
+folder, made by `po4ao.compose.run.Experiment`: the integrator at `reference_gain` and its gain
+scan (best-gain: the best of the scan), modal gains, the predictor and PO4AO, each as fresh
+plant/actor(/learner) processes on identical turbulence, all judged on the same evaluation window.
+Then `po4ao.analysis.bench` writes the tables and figures at the bench folder's top:
+
+    bench.json, bench.md, figures/*.png       the tables (one per scenario) and figures
+    <scenario>-seed<N>/                        one run folder per scenario x seed (see po4ao.compose.run)
+
+Resumable: run again with the same --out (and the same protocol) and a run folder whose summary has
+every controller is not rerun; one interrupted keeps its phases that ran to the end and runs the
+rest. Ctrl-C (or SIGTERM) stops everything cleanly and exits 130; a child dying exits 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+import sys
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from po4ao.common import config as config_mod
+from po4ao.common.service import cli
+from po4ao.common.service.options import add_options, options_from_args
+
+from po4ao.analysis.bench import BEST_GAIN, LINEAR_ROWS, ROWS, RunResult, load_run, write_bench
+
+from .children import ChildFailed
+from .run import DEFAULT_SCAN, INTEGRATOR, Experiment, RunOptions, phases, plan_frames
+
+log = logging.getLogger("po4ao.compose")
+
+DEFAULT_SCENARIOS = ("papyrus-night1-vega", "papyrus-night2-vega", "papyrus-night2-hd177809", "papyrus-night2-cygni",
+                     "papyrus-night3-alphacas", "nominal")
+"""The paper's five nights (its table 3) and the nominal PAPYRUS scenario."""
+
+
+@dataclass
+class BenchOptions:
+    """`po4ao bench`: every controller on every scenario and seed (identical turbulence within a seed), then the tables."""
+
+    scenarios: list[str] = field(default_factory=lambda: list(DEFAULT_SCENARIOS))
+    """Scenarios to bench, presets or TOML files (default: the paper's five nights and nominal)."""
+    controllers: list[str] = field(default_factory=lambda: list(ROWS))
+    """Controllers (rows): integrator (at reference_gain), best-gain (the best of the gain scan), modal-gains, predictive, po4ao."""
+    seeds: int = 3
+    """Plant seeds per scenario: plant.seed = 1..N, the same turbulence for every controller of a seed [-]."""
+    train_episodes: int = 40
+    """PO4AO's episodes after warm-up and before the evaluation window (pre-training and training) [episodes]."""
+    eval_episodes: int = 10
+    """Episodes of the evaluation window, the last of every controller's run [episodes]."""
+    reference_gain: float = 0.4
+    """Gain of the reference integrator (the paper's on-sky setting) [-]."""
+    gain_scan: list[float] = field(default_factory=lambda: list(DEFAULT_SCAN))
+    """Gains of best-gain's scan besides reference_gain (--gain-scan with none: the reference alone) [-]."""
+    paced: bool = True
+    """Hold PO4AO's lockstep loop to loop.loop_hz, as on sky (the linear controllers run unpaced)."""
+    learner_device: str = "auto"
+    """Where PO4AO's learner trains: auto (CUDA if present), cpu or cuda."""
+    start_timeout_s: float = 180.0
+    """Longest wait for the services' liveliness tokens [s]."""
+
+    def check(self) -> None:
+        """Raise ValueError for values the bench cannot run with."""
+        if self.seeds < 1:
+            raise ValueError("--seeds must be >= 1")
+        if not self.scenarios or not self.controllers:
+            raise ValueError("--scenarios and --controllers need at least one name each")
+        unknown = [c for c in self.controllers if c not in ROWS]
+        if unknown:
+            raise ValueError(f"unknown controller {', '.join(unknown)}; expected {', '.join(ROWS)}")
+        if self.train_episodes < 0 or self.eval_episodes < 1:
+            raise ValueError("--train-episodes must be >= 0 and --eval-episodes >= 1")
+
+
+def run_options(opts: BenchOptions) -> RunOptions:
+    """The `po4ao run` options of every run folder: the actor controllers behind the bench's rows
+    (integrator and best-gain: the integrator with the scan), in table order."""
+    wanted = set(opts.controllers)
+    actor = ([INTEGRATOR] if wanted & {INTEGRATOR, BEST_GAIN} else []) + [c for c in ROWS if c in wanted and c not in (INTEGRATOR, BEST_GAIN)]
+    return RunOptions(train_episodes=opts.train_episodes, eval_episodes=opts.eval_episodes, reference_gain=opts.reference_gain,
+                      gain_scan=list(opts.gain_scan) if BEST_GAIN in wanted else [], controllers=actor, paced=opts.paced,
+                      learner_device=opts.learner_device, start_timeout_s=opts.start_timeout_s)
+
+
+@dataclass
+class Planned:
+    """One scenario x seed of the bench."""
+
+    scenario: str
+    seed: int
+    cfg: config_mod.Config
+    run_dir: Path
+    frames: int
+    """Frames of each controller's run [frames]."""
+    eval_from: int
+    """First frame of the evaluation window [frames]."""
+
+
+def plan(opts: BenchOptions, out: Path, overrides: list[str] = ()) -> list[Planned]:
+    """Every scenario x seed, in order (raises ConfigError for a bad scenario or override)."""
+    ropts = run_options(opts)
+    runs = []
+    for scenario in opts.scenarios:
+        for seed in range(1, opts.seeds + 1):
+            cfg = config_mod.load(scenario, [*overrides, f"plant.seed={seed}"])
+            frames, eval_from = plan_frames(cfg, ropts)
+            runs.append(Planned(cfg.name, seed, cfg, out / f"{cfg.name}-seed{seed}", frames, eval_from))
+    return runs
+
+
+@dataclass
+class Resume:
+    """What to do with a run folder: status new (nothing there), done (a complete summary: not
+    rerun), partial (rerun, keeping `keep`: the phases that ran to the end) or conflict (another
+    protocol: stop, `reason` says why)."""
+
+    status: str
+    keep: dict[str, dict[str, Any]] = field(default_factory=dict)
+    reason: str = ""
+
+
+def config_differences(a: str, b: str) -> list[str]:
+    """The dotted keys whose values differ between two config TOML texts (present in one only included)."""
+    def flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            out |= flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v}
+        return out
+
+    try:
+        fa, fb = flat(tomllib.loads(a)), flat(tomllib.loads(b))
+    except tomllib.TOMLDecodeError:
+        return []
+    return sorted(k for k in fa.keys() | fb.keys() if fa.get(k, ...) != fb.get(k, ...))
+
+
+def resume_state(run_dir: Path, config_toml: str, labels: list[str], frames: int, eval_from: int) -> Resume:
+    """Whether the run folder `run_dir` is to be run, rerun in part, left as it is, or is another protocol.
+
+    Parameters
+    ----------
+    config_toml : the effective config the run is to have (its config.toml) [TOML text]
+    labels : the phases' labels the run is to have
+    frames, eval_from : frames per controller and first frame of the evaluation window [frames]
+    """
+    record_path = run_dir / "run.json"
+    if not record_path.is_file():
+        return Resume("new")
+    try:
+        record = json.loads(record_path.read_text())
+        written = (run_dir / "config.toml").read_text()
+    except (OSError, ValueError) as exc:
+        return Resume("new", reason=f"unreadable run record ({exc})")
+    if written != config_toml:
+        keys = config_differences(written, config_toml)
+        return Resume("conflict", reason=f"{run_dir / 'config.toml'} is not this bench's config for it "
+                      f"(differs in {', '.join(keys[:6]) + (' ...' if len(keys) > 6 else '') or 'its text'}: "
+                      "another --set, or a po4ao version with other config keys)")
+    if (record.get("frames"), record.get("eval_from")) != (frames, eval_from):
+        return Resume("conflict", reason=f"{record_path}: {record.get('frames')} frames, evaluation from "
+                      f"{record.get('eval_from')}; this bench: {frames}, from {eval_from}")
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text())
+        if set(labels) <= set(summary.get("controllers", {})) and summary.get("frames") == frames \
+                and summary.get("stats_from") == eval_from:
+            return Resume("done", reason="its summary has every controller")
+    except (OSError, ValueError):
+        pass
+    phases_rec = record.get("phases", {})
+    keep = {k: rec for k in labels if (rec := phases_rec.get(k)) and rec.get("exits") and not any(rec["exits"].values())
+            and (run_dir / "telemetry" / f"{k}.h5").is_file()}
+    return Resume("partial", keep, reason=f"{len(keep)} of {len(labels)} controllers ran to the end")
+
+
+class Bench:
+    """Runs the planned run folders one after the other with one progress bar, then the tables."""
+
+    def __init__(self, opts: BenchOptions, out: Path, overrides: list[str] = (), progress: bool = True,
+                 argv: list[str] | None = None):
+        self.opts, self.out, self.progress, self.argv = opts, out, progress, argv
+        self.ropts = run_options(opts)
+        self.labels = [ph.label for ph in phases(self.ropts)]
+        self.planned = plan(opts, out, list(overrides))
+        self.stop = None
+        self.results: dict[Path, RunResult] = {}
+
+    def decisions(self) -> list[tuple[Planned, Resume]]:
+        return [(p, resume_state(p.run_dir, config_mod.to_toml(p.cfg), self.labels, p.frames, p.eval_from)) for p in self.planned]
+
+    def meta(self) -> dict[str, Any]:
+        return {"command": " ".join(self.argv or []), "scenarios": list(dict.fromkeys(p.scenario for p in self.planned)),
+                "seeds": self.opts.seeds, "controllers": list(self.opts.controllers), "labels": self.labels,
+                "reference_gain": self.opts.reference_gain, "gain_scan": self.ropts.gain_scan,
+                "frames": {p.scenario: p.frames for p in self.planned},
+                "eval_frames": {p.scenario: p.frames - p.eval_from for p in self.planned},
+                "episode_frames": {p.scenario: p.cfg.po4ao.episode_frames for p in self.planned}, "paced_po4ao": self.opts.paced}
+
+    def write_tables(self) -> dict[str, Any]:
+        for p in self.planned:
+            if p.run_dir not in self.results and (p.run_dir / "summary.json").is_file():
+                self.results[p.run_dir] = load_run(p.run_dir, self.out)
+        done = [self.results[p.run_dir] for p in self.planned if p.run_dir in self.results]
+        return write_bench(self.out, done, self.meta(), [c for c in ROWS if c in self.opts.controllers])
+
+    def run(self) -> dict[str, Any] | None:
+        """Run what is not done; the bench.json content, or None if stopped. Raises ValueError for a
+        run folder of another protocol, ChildFailed / RuntimeError / TimeoutError from a run."""
+        from tqdm import tqdm
+        from tqdm.contrib.logging import logging_redirect_tqdm
+
+        self.out.mkdir(parents=True, exist_ok=True)
+        todo = self.decisions()
+        conflicts = [f"{p.run_dir}: {r.reason}" for p, r in todo if r.status == "conflict"]
+        if conflicts:
+            raise ValueError("run folders of another protocol (use another --out):\n  " + "\n  ".join(conflicts))
+        n = len(self.labels)
+        total = sum(p.frames * n for p, _ in todo)
+        done = sum(p.frames * (n if r.status == "done" else len(r.keep)) for p, r in todo)
+        with tqdm(total=total, initial=done, desc="bench", unit="frame", disable=not self.progress, mininterval=1.0,
+                  dynamic_ncols=True) as bar, logging_redirect_tqdm():
+            for p, r in todo:
+                if self.stop is not None and self.stop.is_set():
+                    return None
+                where = f"{p.scenario} seed {p.seed}"
+                if r.status == "done":
+                    log.info("%s: %s is complete (%s): not rerun", where, p.run_dir, r.reason)
+                    continue
+                if r.status == "partial":
+                    log.info("%s: resuming %s: %s (%s kept)", where, p.run_dir, r.reason, ", ".join(r.keep) or "none")
+                    (p.run_dir / "summary.json").unlink(missing_ok=True)
+                elif p.run_dir.exists() and r.reason:
+                    log.info("%s: %s has %s: run afresh", where, p.run_dir, r.reason)
+                    shutil.rmtree(p.run_dir)
+
+                def tick(label: str, frames: int, text: str, where: str = where) -> None:
+                    bar.update(frames)
+                    bar.set_postfix_str(f"{where}, {label}: {text}", refresh=False)
+
+                exp = Experiment(p.cfg, self.ropts, p.run_dir, progress=False, argv=self.argv, on_frames=tick, keep=r.keep)
+                if self.stop is not None:
+                    exp.stop = self.stop
+                t0 = time.monotonic()
+                if exp.run() is None:
+                    return None
+                log.info("%s: run folder %s written in %.0f s", where, p.run_dir, time.monotonic() - t0)
+                self.write_tables()  # the tables so far: a long bench shows its results as it goes
+        return self.write_tables()
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line
+
+
+def build_parser() -> argparse.ArgumentParser:
+    docs = config_mod.field_docs(BenchOptions)
+    p = argparse.ArgumentParser(
+        prog="po4ao bench",
+        description="The controller benchmark: the integrator at gain 0.4, the best gain of a scan, optimised modal "
+        "gains, the predictive controller and PO4AO on each scenario and plant seed, on identical turbulence within "
+        "a seed, each scenario x seed a `po4ao run`-style run folder; then bench.json, bench.md and figures at the "
+        "bench folder's top. Resumable: the same command with the same --out runs only what is not done.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=cli.config_epilog(),
+    )
+    g = p.add_argument_group("what to bench")
+    g.add_argument("--scenarios", nargs="+", default=None, metavar="NAME|PATH",
+                   help=f"{docs['scenarios']} Presets: {', '.join(config_mod.scenario_names())}.")
+    g.add_argument("--controllers", nargs="+", choices=ROWS, default=None, metavar="NAME",
+                   help=f"{docs['controllers']} (default: all)")
+    g.add_argument("--gain-scan", nargs="*", type=float, default=None, metavar="GAIN",
+                   help=f"{docs['gain_scan']} (default: {' '.join(map(str, DEFAULT_SCAN))})")
+    add_options(p, BenchOptions, skip=("scenarios", "controllers", "gain_scan"), title="bench")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one config value in every scenario (repeatable; TOML syntax for the value, e.g. "
+                        "--set po4ao.episode_frames=200); plant.seed is the bench's; keys below")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="bench folder (default: runs/bench-<date>-<time>); an earlier bench's folder resumes it")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    cli.add_log_args(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[2:] if argv is None else argv
+    args = build_parser().parse_args(argv)
+    cli.setup_logging(args.log_level, "bench")
+    opts = options_from_args(args, BenchOptions)
+    for name in ("scenarios", "controllers", "gain_scan"):
+        value = getattr(args, name)
+        if value is not None:
+            setattr(opts, name, list(value))
+    try:
+        opts.check()
+    except ValueError as exc:
+        print(f"po4ao bench: {exc}", file=sys.stderr)
+        return 2
+    if any(o.split("=", 1)[0].strip() == "plant.seed" for o in args.overrides):
+        print("po4ao bench: plant.seed is set by the bench (1..--seeds)", file=sys.stderr)
+        return 2
+    if BEST_GAIN in opts.controllers and not opts.gain_scan:
+        log.warning("best-gain without a gain scan: it is the integrator at %g", opts.reference_gain)
+    out = args.out or Path("runs") / f"bench-{time.strftime('%Y%m%d-%H%M%S')}"
+    try:
+        bench = Bench(opts, out, args.overrides, progress=not args.no_progress, argv=["po4ao", "bench", *argv])
+    except config_mod.ConfigError as exc:
+        print(f"po4ao bench: {exc}", file=sys.stderr)
+        return 2
+    if not set(opts.controllers) & set(LINEAR_ROWS):
+        log.warning("no linear controller: the ratios to the best linear controller stay empty")
+    log.info("bench folder %s: %d scenario(s) x %d seed(s), %s; %d frames per controller, evaluation from frame %d",
+             out, len(opts.scenarios), opts.seeds, ", ".join(bench.labels), bench.planned[0].frames, bench.planned[0].eval_from)
+    with cli.stop_on_signals() as stop:
+        bench.stop = stop
+        try:
+            result = bench.run()
+        except ValueError as exc:
+            print(f"po4ao bench: {exc}", file=sys.stderr)
+            return 2
+        except ChildFailed as exc:
+            print(f"po4ao bench: {exc}", file=sys.stderr)
+            print(f"po4ao bench: stopped; resume with --out {out}", file=sys.stderr)
+            return 1
+        except (TimeoutError, RuntimeError) as exc:
+            print(f"po4ao bench: {exc}", file=sys.stderr)
+            return 1
+    if result is None or stop.is_set():
+        print(f"po4ao bench: interrupted; the services are stopped; resume with --out {out}", file=sys.stderr)
+        return 130
+    print((out / "bench.md").read_text())
+    print(f"bench: {out / 'bench.md'}")
+    return 0
+
+
+__all__ = ["BenchOptions", "Bench", "DEFAULT_SCENARIOS", "Resume", "build_parser", "main", "plan", "resume_state", "run_options"]

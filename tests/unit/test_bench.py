@@ -1,0 +1,285 @@
+"""`po4ao bench`'s decisions and tables on synthetic summaries whose answers are known: the
+frames-to-beat rule, the best linear pick, the ratios and gaps, the mean and spread over seeds, the
+markdown table, which run folders are rerun, and the phases each run folder gets."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from po4ao.analysis.bench import (ON_SKY, RunResult, aggregate, frames_to_beat, markdown, row_labels, scenario_table,
+                                  seed_rows, write_bench)
+from po4ao.analysis.compare import best_of, is_linear, table_order
+from po4ao.common import config as config_mod
+from po4ao.compose.bench import BenchOptions, Resume, plan, resume_state, run_options
+from po4ao.compose.run import RunOptions, phases
+
+STARTS = [0, 200, 400, 600, 800, 1000]
+
+
+@pytest.mark.parametrize("residuals, threshold, expected", [
+    ([10, 9, 5, 6, 4, 4], 5.5, 800),    # below from episode 2, above again at 3, below for good from 4
+    ([4, 4, 4, 4, 4, 4], 5.0, 0),       # below from the start
+    ([10, 9, 4, 4, 4, 6], 5.0, None),   # the last episode is above: not within the run
+    ([10, 9, 8, 7, 6, 5], 5.0, None),   # equal is not below
+    ([10, 9, 4, float("nan"), 4, 4], 5.0, 800),  # a NaN episode is not below
+    ([], 5.0, None),
+])
+def test_frames_to_beat_is_the_first_frame_from_which_the_residual_stays_below(residuals, threshold, expected):
+    assert frames_to_beat(STARTS[:len(residuals)], residuals, threshold) == expected
+
+
+def _m(residual: float, strehl: float, peak: float | None = None, modes: list[float] | None = None) -> dict:
+    return {"residual_nm_rms": residual, "strehl_1450": strehl, "peak_intensity": peak if peak is not None else strehl / 5,
+            "modal_variance": modes or [residual**2 / 2, residual**2 / 2]}
+
+
+def _run(seed: int = 1, *, scale: float = 1.0, episodes: list[float] | None = None, drop: tuple[str, ...] = (),
+         scenario: str = "papyrus-night2-hd177809") -> RunResult:
+    per = {"integrator": _m(5.0 * scale, 0.30, 0.04), "integrator-g0.60": _m(4.0 * scale, 0.40),
+           "modal-gains": _m(3.5 * scale, 0.45), "predictive": _m(3.8 * scale, 0.42), "po4ao": _m(3.0 * scale, 0.50, 0.08)}
+    per = {k: v for k, v in per.items() if k not in drop}
+    summary = {"controllers": per, "oracle_nm_rms": 2.0 * scale, "open_loop_nm_rms": 50.0, "frames": 1200, "stats_from": 800}
+    return RunResult(scenario=scenario, seed=seed, summary=summary, gains={"integrator": 0.4, "integrator-g0.60": 0.6,
+                     "modal-gains": 0.4, "predictive": 0.4, "po4ao": 0.4},
+                     episodes={"start": STARTS, "residual_nm_rms": episodes or [6.0, 5.0, 3.4, 3.6, 3.2, 3.0]},
+                     n_controlled=2, run_dir=f"{scenario}-seed{seed}")
+
+
+def test_one_seed_best_linear_pick_ratios_gaps_and_frames_to_beat():
+    s = seed_rows(_run())
+    rows = s["rows"]
+    assert list(rows) == ["integrator", "best-gain", "modal-gains", "predictive", "po4ao"]
+    assert rows["best-gain"]["label"] == "integrator-g0.60" and rows["best-gain"]["gain"] == 0.6
+    assert s["best_linear"] == "modal-gains" and s["best_linear_rows"] == ["modal-gains"]
+    p = rows["po4ao"]
+    assert p["variance_ratio_best_linear"] == pytest.approx(9 / 12.25)
+    assert p["gap_closed_integrator"] == pytest.approx((25 - 9) / (25 - 4))
+    assert p["gap_closed_best_linear"] == pytest.approx((12.25 - 9) / (12.25 - 4))
+    assert p["strehl_ratio_integrator"] == pytest.approx(0.5 / 0.3)
+    # episodes 3.4 (<3.5), 3.6 (above), then 3.2, 3.0: below for good from the episode at frame 800
+    assert p["frames_to_beat"] == 800
+    assert rows["integrator"]["gap_closed_integrator"] == pytest.approx(0.0)
+    assert rows["modal-gains"]["variance_ratio_best_linear"] == pytest.approx(1.0)
+    assert rows["integrator"]["frames_to_beat"] is None  # only PO4AO's learning is timed
+    assert s["relative_peak_intensity"] == pytest.approx(0.04 / 0.08)  # paper table 3: integrator / PO4AO
+
+
+def test_best_gain_is_the_reference_when_it_is_the_best_of_the_scan_and_only_asked_rows_compete():
+    run = _run()
+    run.summary["controllers"]["integrator-g0.60"]["residual_nm_rms"] = 6.0
+    labels = row_labels(run.summary["controllers"], ["integrator", "best-gain", "po4ao"])
+    assert labels == {"integrator": "integrator", "best-gain": "integrator", "po4ao": "po4ao"}
+    # modal-gains is in the summary but not asked for: the best linear is the integrator's best gain
+    s = seed_rows(run, ["integrator", "best-gain", "po4ao"])
+    assert s["best_linear"] == "integrator" and s["best_linear_rows"] == ["integrator", "best-gain"]
+    assert s["rows"]["po4ao"]["variance_ratio_best_linear"] == pytest.approx(9 / 25)
+    assert "modal-gains" not in s["rows"]
+
+
+def test_without_a_linear_controller_the_ratios_are_none_not_a_crash():
+    s = seed_rows(_run(drop=("integrator", "integrator-g0.60", "modal-gains", "predictive")), ["po4ao"])
+    p = s["rows"]["po4ao"]
+    assert s["best_linear"] is None
+    assert p["variance_ratio_best_linear"] is None and p["gap_closed_integrator"] is None and p["frames_to_beat"] is None
+
+
+def test_mean_and_spread_over_seeds():
+    a = aggregate([1.0, 2.0, 3.0, None])
+    assert (a["mean"], a["std"], a["n"]) == (pytest.approx(2.0), pytest.approx(1.0), 3)
+    assert a["values"] == [1.0, 2.0, 3.0, None]
+    assert aggregate([4.0])["std"] is None and aggregate([None])["mean"] is None
+    # seed 2: every residual 2x, so the ratios are the same and the residuals double; PO4AO never
+    # stays below the best linear controller there
+    t = scenario_table([_run(1), _run(2, scale=2.0, episodes=[20, 10, 8, 7, 7.5, 7.1])])
+    p = t["rows"]["po4ao"]
+    assert p["residual_nm_rms"]["mean"] == pytest.approx(4.5) and p["residual_nm_rms"]["std"] == pytest.approx(math.sqrt(4.5))
+    assert p["variance_ratio_best_linear"]["mean"] == pytest.approx(9 / 12.25) and p["variance_ratio_best_linear"]["std"] == pytest.approx(0)
+    assert p["frames_to_beat"]["values"] == [800, None] and p["frames_to_beat"]["n"] == 1
+    assert t["seeds"] == [1, 2] and t["best_linear"] == ["modal-gains", "modal-gains"]
+    assert t["rows"]["integrator"]["modal_variance"] == pytest.approx([(12.5 + 50) / 2] * 2)
+    sky = ON_SKY["papyrus-night2-hd177809"]
+    assert t["on_sky"]["strehl_ratio"] == pytest.approx(0.2245 / 0.1286) == pytest.approx(sky.strehl_ratio)
+
+
+def _cells(md: str, row: str) -> list[str]:
+    line = next(ln for ln in md.splitlines() if ln.startswith(f"| {row}"))
+    return [c.strip() for c in line.strip("|").split("|")]
+
+
+def test_markdown_table_has_every_column_of_po4ao_filled():
+    t = scenario_table([_run(1), _run(2, scale=2.0, episodes=[20, 10, 8, 7, 7.5, 7.1])])
+    md = markdown({"bench": {"command": "po4ao bench"}, "scenarios": {"papyrus-night2-hd177809": t}, "figures": {}})
+    head = _cells(md, "controller")
+    po4ao = _cells(md, "po4ao")
+    assert len(po4ao) == len(head) == 9
+    assert all(c and c != "-" for c in po4ao), po4ao
+    assert po4ao[1] == "4.5 ± 2.1" and po4ao[8] == f"{0.2245 / 0.1286:.2f}"
+    assert po4ao[6] == "800 (1 of 2 seeds: not within the run)"
+    assert _cells(md, "best-gain")[0] == "best-gain (g = 0.60)"
+    for row in ("integrator", "best-gain", "modal-gains", "predictive"):
+        cells = _cells(md, row)
+        assert all(c != "-" for i, c in enumerate(cells) if i not in (6, 8)), (row, cells)
+    one = scenario_table([_run(1, scenario="tiny", episodes=[9, 9, 9, 9, 9, 9])])
+    md = markdown({"scenarios": {"tiny": one}, "figures": {}})
+    assert _cells(md, "po4ao")[6] == "not within the run" and _cells(md, "po4ao")[8] == "no on-sky night"
+
+
+def test_write_bench_writes_the_json_markdown_and_figures(tmp_path):
+    out = write_bench(tmp_path, [_run(1), _run(2, scale=1.5), _run(1, scenario="tiny")], {"command": "po4ao bench"})
+    assert set(out["scenarios"]) == {"papyrus-night2-hd177809", "tiny"}
+    assert json.loads((tmp_path / "bench.json").read_text())["scenarios"]["tiny"]["seeds"] == [1]
+    md = (tmp_path / "bench.md").read_text()
+    for name in ("modes-papyrus-night2-hd177809.png", "modes-tiny.png", "summary.png"):
+        assert (tmp_path / "figures" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"(figures/{name})" in md
+    assert "figures_failed" not in out
+
+
+def test_compare_knows_the_linear_labels():
+    assert all(is_linear(k) for k in ("integrator", "integrator-g0.60", "modal-gains", "predictive"))
+    assert not is_linear("po4ao")
+    assert best_of({"integrator": 5.0, "predictive": 3.0, "po4ao": 1.0, "modal-gains": None}, is_linear) == "predictive"
+    assert best_of({"po4ao": 1.0}, is_linear) is None
+    order = table_order({k: k for k in ("predictive", "x", "modal-gains", "integrator-g0.60", "integrator", "po4ao")},
+                        "integrator", "po4ao")
+    assert list(order) == ["po4ao", "integrator", "integrator-g0.60", "modal-gains", "predictive", "x"]
+
+
+def test_run_phases_default_unchanged_and_any_actor_controller():
+    assert [(p.label, p.controller, p.gain) for p in phases(RunOptions(gain_scan=[0.4, 0.6]))] == [
+        ("integrator", "integrator", 0.4), ("integrator-g0.60", "integrator", 0.6), ("po4ao", "po4ao", 0.4)]
+    assert [p.label for p in phases(RunOptions(skip_integrator=True))] == ["po4ao"]
+    ph = phases(RunOptions(controllers=["integrator", "modal-gains", "predictive", "po4ao"], gain_scan=[0.6]))
+    assert [p.label for p in ph] == ["integrator", "integrator-g0.60", "modal-gains", "predictive", "po4ao"]
+    assert [p.learns for p in ph] == [False, False, False, False, True]
+    assert ph[2].gain == 0.4  # the tuners start from the reference gain
+    with pytest.raises(ValueError, match="unknown controller"):
+        phases(RunOptions(controllers=["lqg"]))
+
+
+def test_bench_rows_map_to_the_run_phases():
+    r = run_options(BenchOptions(controllers=["best-gain", "po4ao"], gain_scan=[0.3, 0.6]))
+    assert r.controllers == ["integrator", "po4ao"] and r.gain_scan == [0.3, 0.6]
+    r = run_options(BenchOptions(controllers=["po4ao", "predictive", "integrator"], gain_scan=[0.3]))
+    assert r.controllers == ["integrator", "predictive", "po4ao"] and r.gain_scan == []  # no best-gain: no scan
+    tmp = Path("/nonexistent")
+    planned = plan(BenchOptions(scenarios=["tiny"], seeds=2), tmp, ["po4ao.episode_frames=200", "po4ao.warmup_episodes=3"])
+    assert [(p.run_dir, p.cfg.plant.seed) for p in planned] == [(tmp / "tiny-seed1", 1), (tmp / "tiny-seed2", 2)]
+    assert planned[0].frames == (3 + 40 + 10) * 200 and planned[0].eval_from == (3 + 40) * 200
+
+
+LABELS = ["integrator", "integrator-g0.60", "po4ao"]
+
+
+def _folder(path, cfg_toml: str, *, frames=1200, eval_from=800, summary_labels=LABELS, exits=None, telemetry=LABELS):
+    path.mkdir(parents=True)
+    (path / "config.toml").write_text(cfg_toml)
+    exits = exits if exits is not None else {k: {"plant": 0, "actor": 0} for k in LABELS}
+    (path / "run.json").write_text(json.dumps({"frames": frames, "eval_from": eval_from, "phases": {
+        k: ({"gain": 0.4} | ({"exits": e} if e is not None else {})) for k, e in exits.items()}}))
+    if summary_labels is not None:
+        (path / "summary.json").write_text(json.dumps({"controllers": {k: {} for k in summary_labels},
+                                                       "frames": frames, "stats_from": eval_from}))
+    (path / "telemetry").mkdir()
+    for k in telemetry:
+        (path / "telemetry" / f"{k}.h5").write_bytes(b"x")
+    return path
+
+
+def test_resume_decisions(tmp_path):
+    toml = config_mod.to_toml(config_mod.load("tiny"))
+    state = lambda p: resume_state(p, toml, LABELS, 1200, 800)  # noqa: E731
+    assert state(tmp_path / "absent") == Resume("new")
+    assert state(_folder(tmp_path / "done", toml)).status == "done"
+    # interrupted in PO4AO: the integrators ran to the end and are kept; PO4AO (no exits) is rerun
+    r = state(_folder(tmp_path / "cut", toml, summary_labels=None,
+                      exits={"integrator": {"plant": 0}, "integrator-g0.60": {"plant": 0}, "po4ao": None}))
+    assert r.status == "partial" and set(r.keep) == {"integrator", "integrator-g0.60"}
+    # a summary without every controller asked for (predictive added): rerun, keeping what ran
+    r = resume_state(_folder(tmp_path / "more", toml), toml, [*LABELS, "predictive"], 1200, 800)
+    assert r.status == "partial" and set(r.keep) == set(LABELS)
+    # a phase that failed, or whose telemetry is gone, is not kept
+    r = state(_folder(tmp_path / "bad", toml, summary_labels=None, telemetry=["integrator"],
+                      exits={"integrator": {"plant": 0}, "integrator-g0.60": {"plant": 1}, "po4ao": {"plant": 0}}))
+    assert r.status == "partial" and set(r.keep) == {"integrator"}
+    # another protocol: another config, or other frames
+    r = state(_folder(tmp_path / "cfg", toml.replace("seed = 1", "seed = 5")))
+    assert r.status == "conflict" and "plant.seed" in r.reason
+    assert state(_folder(tmp_path / "frames", toml, frames=2400)).status == "conflict"
+
+
+def test_a_resumed_run_folder_keeps_its_finished_phases_and_the_bench_reads_it(tmp_path):
+    """Every phase ran to the end before: the Experiment starts no process, writes the summary from the
+    kept telemetry, and the bench reads PO4AO's episodes from it: below the best integrator (4 nm)
+    in episode 4, above in 5, below for good from episode 6 (frame 6 x 200)."""
+    import sys
+
+    import numpy as np
+
+    sys.path.insert(0, str(Path(__file__).parent))  # pytest imports with importlib: the sibling module by its folder
+    from test_analysis import EPISODE, T, _config_toml, write_synthetic
+
+    from po4ao.analysis.bench import load_run
+    from po4ao.compose.run import Experiment
+
+    out = tmp_path / "synthetic-seed7"
+    (out / "telemetry").mkdir(parents=True)
+    po4ao = np.repeat([6.0, 6.0, 6.0, 6.0, 3.0, 5.0, 3.0, 3.0, 3.0, 3.0], EPISODE)
+    assert po4ao.size == T
+    for label, residual in (("integrator", 5.0), ("integrator-g0.60", 4.0), ("po4ao", po4ao)):
+        write_synthetic(out / "telemetry" / f"{label}.h5", residual)
+    cfg = config_mod.from_toml(_config_toml())
+    cfg.po4ao.warmup_episodes = 1
+    opts = RunOptions(gain_scan=[0.6], train_episodes=4, eval_episodes=5)  # (1 + 4 + 5) x 200 = T frames, eval from 1000
+    toml = config_mod.to_toml(cfg)
+    (out / "config.toml").write_text(toml)
+    done = {"exits": {"plant": 0, "actor": 0}}
+    (out / "run.json").write_text(json.dumps({"frames": T, "eval_from": 1000, "phases": {
+        "integrator": {"gain": 0.4, **done}, "integrator-g0.60": {"gain": 0.6, **done}, "po4ao": {"gain": 0.4, **done}}}))
+    labels = ["integrator", "integrator-g0.60", "po4ao"]
+    r = resume_state(out, toml, labels, T, 1000)
+    assert r.status == "partial" and set(r.keep) == set(labels)  # no summary yet
+    summary = Experiment(cfg, opts, out, progress=False, keep=r.keep).run()
+    assert set(summary["controllers"]) == set(labels) and summary["best_linear"] == "integrator-g0.60"
+    assert resume_state(out, toml, labels, T, 1000).status == "done"
+    run = load_run(out, tmp_path)
+    assert (run.scenario, run.seed, run.run_dir, run.gains["integrator-g0.60"]) == ("synthetic", 7, "synthetic-seed7", 0.6)
+    row = seed_rows(run, ["integrator", "best-gain", "po4ao"])["rows"]["po4ao"]
+    assert row["frames_to_beat"] == 6 * EPISODE
+    assert row["variance_ratio_best_linear"] == pytest.approx((5**2 + 4 * 3**2) / 5 / 4**2, rel=1e-5)  # window: episodes 5-9
+
+
+def test_the_bench_hears_every_frame_of_a_phase_once_with_its_own_bar_off():
+    """Experiment._follow with the phase's bar disabled (as in the bench) reports the frames since the
+    last report, from the plant's counter, and the rest when the plant exits: they add up to the phase."""
+    from po4ao.compose.run import Experiment, Phase
+
+    heard: list[tuple[str, int]] = []
+    exp = Experiment(config_mod.load("tiny"), RunOptions(), Path("/nonexistent"), progress=False,
+                     on_frames=lambda label, n, text: heard.append((label, n)))
+    counts = iter([100, 250, 250, 900])
+
+    class Plant:
+        polls = 0
+
+        def poll(self):
+            self.polls += 1
+            return None if self.polls <= 4 else 0
+
+    class Watch:
+        def counter(self, service, name):
+            return next(counts)
+
+        def latest(self, service):
+            return None
+
+    class Children:
+        def check(self, *args, **kw):
+            pass
+
+    exp._follow(Phase("integrator", "integrator", 0.4), Plant(), Children(), Watch())
+    assert heard == [("integrator", 100), ("integrator", 150), ("integrator", 650), ("integrator", exp.frames - 900)]
