@@ -19,7 +19,11 @@ the paths run interleaved, frame by frame, so that they share the machine's drif
   recording; the compiled path's one call), with `runner.prepare_next()` between frames (untimed);
 - `layer2_us`: the layer-2 product alone in that path's precision, torch.mm (F x 9F) @ (9F x n^2)
   on preallocated tensors (bf16 in, bf16 out for bf16), timed in the same frames;
-  `layer2_kernel_us` (compiled): the kernel's own layer-2 GEMMs alone on its buffers;
+  `layer2_kernel_us` (compiled): the kernel's own layer-2 GEMMs alone on its buffers, after
+  prepare_next; `layer2_slot_us` (compiled): the same GEMMs in act's own place in the frame (after
+  the same work as act, so with the same cache misses), on every other timed frame, whose act is
+  then not timed (it would find the layer-2 data in cache): act / layer2_slot is the overhead
+  around the arithmetic with the cache state the same for both;
   `act_stages_us` (compiled): act's stages (`profile_act()`: layer 1, layer 2, bias + ReLU, layer 3
   + tanh, modal filter) p50, re-run right after the timed act, i.e. with its data in cache, and
   `act_warm_us` their sum: act without the cache misses the other paths' work between frames causes.
@@ -146,7 +150,7 @@ def measure(history: int, filters: int, n_across: int, frames: int, rng: np.rand
     for d in ("bf16",):
         w2[d], cols[d], z2[d] = w2["fp32"].bfloat16(), cols["fp32"].bfloat16(), z2["fp32"].bfloat16()
     clock = time.perf_counter_ns
-    t = [{k: [] for k in ("act", "prepare_next", "runner", "layer2", "layer2_kernel")} for _ in live]
+    t = [{k: [] for k in ("act", "prepare_next", "runner", "layer2", "layer2_kernel", "layer2_slot")} for _ in live]
     stages: list[dict[str, list[int]]] = [{} for _ in live]
     err = [0.0 for _ in live]
     obs = (0.01 * rng.standard_normal((WARMUP + frames, n_valid))).astype(np.float32)
@@ -164,6 +168,11 @@ def measure(history: int, filters: int, n_across: int, frames: int, rng: np.rand
                 torch.mm(w2[d], cols[d], out=z2[d])
                 t1 = clock()
                 ctl.push_obs(o)
+                in_slot = timed and rec["path"] == "compiled" and i % 2 == 1
+                if in_slot:  # layer 2 alone where act runs, then act (not timed: layer 2's data now in cache)
+                    ts = clock()
+                    ctl._fast._kernel.layer2_only()
+                    t[j]["layer2_slot"].append(clock() - ts)
                 t2 = clock()
                 a = ctl.reference_step() if rec["path"] == "reference" else ctl._fast.act()
                 t3 = clock()
@@ -191,7 +200,8 @@ def measure(history: int, filters: int, n_across: int, frames: int, rng: np.rand
                 runner.take_finished()
                 if timed:
                     t[j]["layer2"].append(t1 - t0)
-                    t[j]["act"].append(t3 - t2)
+                    if not in_slot:
+                        t[j]["act"].append(t3 - t2)
                     t[j]["prepare_next"].append(t5 - t4)
                     t[j]["runner"].append(t8 - t7)
                     if rec["path"] == "compiled":
@@ -207,6 +217,7 @@ def measure(history: int, filters: int, n_across: int, frames: int, rng: np.rand
                        describe=ctl.describe())
             if t[j]["layer2_kernel"]:
                 rec["layer2_kernel_us"] = stats(t[j]["layer2_kernel"])
+                rec["layer2_slot_us"] = stats(t[j]["layer2_slot"])
                 rec["act_stages_us"] = {name: float(np.median(ns)) / 1e3 for name, ns in stages[j].items()
                                         if name != "history"}
                 rec["act_warm_us"] = sum(rec["act_stages_us"].values())
@@ -242,9 +253,9 @@ def main() -> None:
     print()
     print("| k | F | path | precision | act p50 / p99 / max [us] | prepare_next p50 / p99 [us] "
           "| runner.step p50 / p99 / max [us] | layer 2 torch.mm p50 [us] | layer 2 in kernel p50 [us] "
-          "| act / layer 2 (torch.mm) | act / layer 2 in kernel | act warm p50 [us] (/ its layer-2 stage) "
-          "| max rel err |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| act / layer 2 (torch.mm) | act / layer 2 in kernel | layer 2 in act's slot p50 [us] (act / it) "
+          "| act warm p50 [us] (/ its layer-2 stage) | max rel err |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     fmt = lambda x: f"{x['p50']:.0f} / {x['p99']:.0f} / {x['max']:.0f}"  # noqa: E731
     records = []
     for k in args.history:
@@ -252,17 +263,19 @@ def main() -> None:
             for r in measure(k, f, args.n_across, args.frames, rng, tuple(args.paths), tuple(args.precisions)):
                 records.append(r)
                 if "skipped" in r:
-                    print(f"| {k} | {f} | {r['path']} | {r['precision']} | {r['skipped']} | | | | | | | | |", flush=True)
+                    print(f"| {k} | {f} | {r['path']} | {r['precision']} | {r['skipped']} | | | | | | | | | |", flush=True)
                     continue
                 l2k = f"{r['layer2_kernel_us']['p50']:.0f}" if "layer2_kernel_us" in r else "-"
                 rk = f"{r['act_us']['p50'] / r['layer2_kernel_us']['p50']:.2f}" if "layer2_kernel_us" in r else "-"
+                ls = (f"{r['layer2_slot_us']['p50']:.0f} ({r['act_us']['p50'] / r['layer2_slot_us']['p50']:.2f})"
+                      if "layer2_slot_us" in r else "-")
                 aw = (f"{r['act_warm_us']:.0f} ({r['act_warm_us'] / r['act_stages_us']['layer2']:.2f})"
                       if "act_warm_us" in r else "-")
                 e = "-" if r["max_rel_err"] is None else ("ref" if r["path"] == "reference" else f"{r['max_rel_err']:.1e}")
                 print(f"| {k} | {f} | {r['path']} | {r['precision']} | {fmt(r['act_us'])} "
                       f"| {r['prepare_next_us']['p50']:.0f} / {r['prepare_next_us']['p99']:.0f} | {fmt(r['runner_step_us'])} "
                       f"| {r['layer2_us']['p50']:.0f} | {l2k} | {r['act_us']['p50'] / r['layer2_us']['p50']:.2f} "
-                      f"| {rk} | {aw} | {e} |",
+                      f"| {rk} | {ls} | {aw} | {e} |",
                       flush=True)
     if args.json:
         args.json.write_text(json.dumps({"cpu": cpu_record(), "date": str(datetime.date.today()), "torch": torch.__version__,
