@@ -41,9 +41,7 @@ class ModalGainsRunner:
     it in the boundary's step instead (deterministic, for tests)."""
 
     policy_version = 0
-    answered_by = "modal-gains"
     answered_version = 0
-    controller = "modal-gains"
 
     def __init__(self, cfg: config_mod.Config, mask: np.ndarray, modal_basis: np.ndarray, n_controlled: int,
                  background: bool = True):
@@ -97,17 +95,35 @@ class ModalGainsRunner:
         return "modal-gains" if self.tunings else "tuning"
 
     @property
+    def controller(self) -> str:
+        """The law of the next frame: 'integrator' (control.gain on every mode) while tuning, then 'modal-gains'."""
+        return "modal-gains" if self.tunings else "integrator"
+
+    @property
+    def answered_by(self) -> str:
+        """The law that answered the last step (the Cmd's `controller`)."""
+        return self.controller
+
+    @property
     def counters(self) -> dict[str, int]:
         return {**self.dm.counts(), "modal_tunings": self.tunings, "modal_tuning_frames": self._tuning_frames,
                 "modal_tuning_us": self._tuning_us, "modal_tuning_errors": self.tuning_errors}
 
     def _record(self, o: np.ndarray) -> np.ndarray:
-        """c_t = M^+ o_t (into a scratch array), kept while recording [coefficient units]."""
+        """c_t = M^+ o_t (into a scratch array), kept while recording, the newest `_capacity` frames
+        in a ring [coefficient units]."""
         np.matmul(self._pinv, o, out=self._c)
-        if self._recording and self._n < self._capacity:
-            self._rec[self._n] = self._c
+        if self._recording:
+            self._rec[self._n % self._capacity] = self._c
             self._n += 1
         return self._c
+
+    def _recorded(self) -> np.ndarray:
+        """The ring's frames in time order (a new array)."""
+        if self._n <= self._capacity:
+            return self._rec[: self._n].copy()
+        head = self._n % self._capacity
+        return np.concatenate([self._rec[head:], self._rec[:head]])
 
     def step(self, obs: Obs) -> np.ndarray:
         self.dm.arrive(obs)
@@ -136,9 +152,10 @@ class ModalGainsRunner:
         hp = self.hp
         period = hp.tuning_episodes if self.tunings == 0 else hp.retune_episodes  # 0: never again
         busy = self._worker is not None and self._worker.is_alive()
-        if period and self._since >= period and not busy and self._pending is None and self._n >= 2:
-            data, gains = self._rec[: self._n], self.gains.copy()
-            self._rec = np.empty_like(self._rec)  # the tuning owns `data`
+        # a tuning takes the newest tuning_episodes episodes of frames (Obs answered or not: the ring is
+        # full once that many episodes were answered under the gains in force)
+        if period and self._since >= period and not busy and self._pending is None and self._n >= self._capacity:
+            data, gains = self._recorded(), self.gains.copy()
             self._n, busy = 0, True
             if self.background:
                 self._worker = threading.Thread(target=self._tune, args=(data, gains), name="modal-gains-tuner",
@@ -161,12 +178,12 @@ class ModalGainsRunner:
         seg = min(int(self.hp.psd_segment), data.shape[0])
         try:
             result = mg.tune_gains(data, gains, self.grid, self.delay, self.leak, self.loop_hz, seg, self.hp.noise_band)
-        except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:  # keep the gains in force
+        except Exception as exc:  # noqa: BLE001 - a failed tuning keeps the gains in force, never ends the loop
             self.tuning_error = f"{type(exc).__name__}: {exc}"
             self.tuning_errors += 1
             return
-        if not np.all(np.isfinite(result.gains)):
-            self.tuning_error, self.tuning_errors = "non-finite gains", self.tuning_errors + 1
+        if not (np.all(np.isfinite(result.gains)) and np.all(np.isfinite(result.predicted))):
+            self.tuning_error, self.tuning_errors = "non-finite gains or predicted variance", self.tuning_errors + 1
             return
         self._tuning_us = (time.perf_counter_ns() - t0) // 1000
         self._tuning_frames = int(data.shape[0])

@@ -189,8 +189,13 @@ class PredictiveRunner:
         except Exception:  # a fit must never take the loop down: the integrator (or the last fit) goes on
             log.exception("predictive: the fit failed")
             pred = None
+        if pred is not None and not pred.stable:
+            log.warning("predictive: the fit (%d samples) leaves the loop unstable at a %.2f sensor response even "
+                        "with lambda raised %d times; not used", pred.samples, hp.min_response, pred.raised)
+            pred = None
         if pred is None:
             self.fit_failures += 1
+            self._due = True  # tried again at the next episode boundary (a first fit too, with refit_episodes 0)
             return
         self.fits += 1
         self.fit_frames = pred.samples

@@ -130,6 +130,10 @@ class ModalTuning:
     """Estimated open-loop turbulence variance, noise removed [coefficient units^2]."""
 
 
+E2_FLOOR = 1e-12
+"""|E(f; g_cur)|^2 below which a PSD bin is left out of the open-loop estimate [-]."""
+
+
 def tune_gains(coeffs: np.ndarray, current_gains: np.ndarray, grid: np.ndarray, delay: int, leak: float,
                loop_hz: float, segment: int, noise_band: float) -> ModalTuning:
     """The optimal gain of each mode, from its measured closed-loop residual coefficients `coeffs`
@@ -140,7 +144,10 @@ def tune_gains(coeffs: np.ndarray, current_gains: np.ndarray, grid: np.ndarray, 
     m = p_cl.shape[1]
     g_cur = np.broadcast_to(np.asarray(current_gains, dtype=float), (m,))
     e2_cur = np.abs(rejection_transfer(f[:, None], g_cur[None, :], delay, leak, loop_hz)) ** 2  # (F, m)
-    p_ol = p_cl / e2_cur
+    # Where the loop rejected everything (E = 0: the DC bin of a leak-free integrator) the data say
+    # nothing of the open-loop PSD: those bins are left out rather than divided by zero.
+    seen = e2_cur > E2_FLOOR
+    p_ol = np.where(seen, p_cl / np.where(seen, e2_cur, 1.0), 0.0)
     p_noise = noise_plateau(p_ol, f, noise_band)
     p_turb = np.maximum(p_ol - p_noise[None, :], 0.0)
     cost = predicted_variance(f, p_turb, p_noise, grid, delay, leak, loop_hz)  # (G, m)

@@ -118,6 +118,9 @@ class LagVector:
         return self.run >= self.n
 
 
+MAX_RAISES = 4
+"""Times a fit raises every lambda 10x at most for the loop to be stable down to the minimum sensor response [-]."""
+
 @dataclass
 class LinearPredictor:
     """y_hat_(t+d) = F h_t, h_t the `LagVector` [nm]; F0 acts on y_t, Frest on the older frames, so
@@ -139,6 +142,9 @@ class LinearPredictor:
     """Held-out prediction error / held-out POL power, all modes scaled to unit rms (NaN: no split) [-]."""
     raised: int = 0
     """Times every lambda was raised 10x for the loop to be stable down to the minimum sensor response [-]."""
+    stable: bool = True
+    """The loop with this predictor is stable down to the minimum sensor response (False: it was not,
+    even with every lambda raised MAX_RAISES times; the controller then does not use it)."""
 
     def __post_init__(self) -> None:
         m = self.F.shape[0]
@@ -313,12 +319,13 @@ def fit_predictor(segments: list[np.ndarray], history: int, delay: int, regresso
             for k in range(n):
                 W[k * m + np.arange(m), np.arange(m)] = w[:, k]
         F = W.T * scale[:, None] / scaled[None, :]  # back to nm: y_hat_j = s_j sum W (y / s)
-        if min_response <= 0.0 or raised == 4 or all(
-                pol_loop_radius(F, n, d, r, gain, leak) < 1.0 for r in (min_response, 0.5 * (1.0 + min_response))):
+        stable = min_response <= 0.0 or all(
+            pol_loop_radius(F, n, d, r, gain, leak) < 1.0 for r in (min_response, 0.5 * (1.0 + min_response)))
+        if stable or raised == MAX_RAISES:
             break
         raised += 1
     return LinearPredictor(F=F, history=n, delay=d, regressor=regressor, lambdas=rel[choice] * 10.0**raised,
-                           samples=int(N), holdout_error=holdout, raised=raised)
+                           samples=int(N), holdout_error=holdout, raised=raised, stable=stable)
 
 
 __all__ = ["REGRESSORS", "LagVector", "LinearPredictor", "PseudoOpenLoop", "fit_predictor", "pol_loop_radius"]

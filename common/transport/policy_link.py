@@ -133,7 +133,8 @@ class PolicyPublisher:
 @dataclass
 class ClientCounters(Counters):
     """What the receiving end counts. Every weights message received ends in exactly one of
-    rejected_weights, weights_offered (taken), weights_refused, weights_superseded."""
+    weights_dropped (never decoded), rejected_weights, weights_offered (taken), weights_refused,
+    weights_superseded."""
 
     weights_received: int = 0
     """Decoded and verified (live or from the query) [messages]."""
@@ -147,6 +148,8 @@ class ClientCounters(Counters):
     """Not newer than the newest built or taken, of another architecture, or refused by the runner [messages]."""
     weights_superseded: int = 0
     """Never built or never offered: a newer one came first, or more than PENDING_WEIGHTS waited [messages]."""
+    weights_dropped: int = 0
+    """Payloads dropped before decoding: more than PENDING_WEIGHTS waited for the builder thread [messages]."""
     rejected_weights: Rejections = rejections("PolicyWeights", log, first=20, every=100)
 
 
@@ -294,7 +297,7 @@ class PolicyClient:
         """The subscription's callback: queue the payload for the builder thread (microseconds)."""
         with self._cond:
             if len(self._raw) == self._raw.maxlen:
-                self.counters.weights_superseded += 1  # the oldest waiting one is dropped: newer ones came since
+                self.counters.weights_dropped += 1  # the oldest waiting payload: newer ones came since
             self._raw.append(payload)
             self._cond.notify_all()
 

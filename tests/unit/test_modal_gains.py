@@ -126,6 +126,20 @@ def test_tuner_is_consistent_under_its_own_gains():
     assert np.all(np.abs(again - first) < 0.08), (first, again)
 
 
+def test_tuner_with_a_leak_free_integrator_leaves_out_the_bin_it_cannot_see():
+    """leak = 1: E(0) = 0, the DC bin's open-loop power is unknown; it is left out, and the gains
+    are those of the leaky case (not every mode at the grid's lowest gain with NaN predictions)."""
+    delay = 2
+    w, n = _three_modes(0, 4000)
+    grid = mg.gain_grid(delay, 1.0, 0.02, 1.0, 50, 1.5)
+    free = mg.tune_gains(simulate(w, n, 0.4, delay, 1.0)[0], 0.4, grid, delay, 1.0, FS, 256, 0.2)
+    leaky = mg.tune_gains(simulate(w, n, 0.4, delay, 0.99)[0], 0.4, grid, delay, 0.99, FS, 256, 0.2)
+    assert np.all(np.isfinite(free.predicted)) and np.all(np.isfinite(free.gains))
+    slow, fast, noisy = free.gains
+    assert fast > 0.4 > slow > noisy, free.gains
+    assert np.all(np.abs(free.gains - leaky.gains) < 0.1), (free.gains, leaky.gains)
+
+
 # --- the runner, over Obs, on a simulated delay-d loop -----------------------------------------
 
 N_ACROSS, N_MODES = 5, 6
@@ -189,7 +203,7 @@ def test_runner_is_a_runner_and_the_integrator_while_tuning():
     cfg = _cfg(episode_frames=200)
     runner = make_runner("modal-gains", cfg, MASK, BASIS, N_MODES)
     assert isinstance(runner, ModalGainsRunner) and isinstance(runner, Runner)
-    assert runner.phase == "tuning" and runner.controller == runner.answered_by == "modal-gains"
+    assert runner.phase == "tuning" and runner.controller == runner.answered_by == "integrator"
     ref, loop_a, loop_b = IntegratorRunner(cfg, N_ACT), DelayLoop(300), DelayLoop(300)
     for _ in range(300):  # the residual is in the controlled span: M diag(g0) M^+ o = g0 o
         va, vb = runner.step(loop_a.obs()), ref.step(loop_b.obs())

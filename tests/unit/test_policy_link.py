@@ -166,3 +166,22 @@ def test_a_real_time_actor_decodes_and_builds_weights_below_its_loop_thread():
     assert seen["loop"] == os.SCHED_FIFO
     assert seen["decode"] == (os.SCHED_OTHER, "learner/policy")
     assert seen["policy"] == (os.SCHED_OTHER, "policy-builder")
+
+
+def test_payloads_beyond_the_builders_queue_are_dropped_oldest_first_and_counted_once():
+    net, k = FakeNetwork(), Keys(LOOP)
+    runner = _Runner()
+    with FakeBus(net, role="learner", cfg=BusConfig(loop=LOOP)) as lr, FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP)) as actor:
+        PolicyPublisher(lr, k).start()
+        client = PolicyClient(actor, k, build=runner.build_policy)
+        n = 3 + client._raw.maxlen
+        for version in range(1, n + 1):  # queued before the builder runs: as if it were held up that long
+            client._queue(m.encode(m.PolicyWeights(loop=LOOP, policy_version=version, arch=ARCH,
+                                                   tensors=_tensors(version), trained_on_episode=10 * version)))
+        client.start(query_timeout_s=0.1)
+        assert client.settle()
+        c = client.counters
+        assert c.weights_dropped == 3 and c.weights_received == n - 3
+        assert runner.built == [n]  # only the newest is built
+        assert c.weights_dropped + c.weights_received == n and c.weights_superseded == n - 4
+        client.close()

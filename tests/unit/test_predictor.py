@@ -277,3 +277,31 @@ def test_runner_beats_the_best_integrator_by_20_percent_on_noisy_ar2_turbulence(
     assert runner.phase == "predictive" and runner.policy_version == runner.fits - 1 >= 4  # the last waits for a boundary
     assert runner.counters["rows_policy"] > 2000
     assert pred < 0.8 * best, (pred, best)
+
+
+def test_a_failed_or_unstable_fit_is_not_used_and_is_tried_again_at_the_next_boundary(monkeypatch):
+    """With refit_episodes 0 (fit once), a first fit that fails, then one that leaves the loop
+    unstable at the minimum sensor response, are both refused (counted); the next one is used."""
+    import dataclasses
+
+    import po4ao.actor.predictive as predictive
+
+    real, calls = predictive.fit_predictor, []
+
+    def flaky(*args, **kwargs):
+        calls.append(len(calls))
+        if len(calls) == 1:
+            raise np.linalg.LinAlgError("singular")
+        pred = real(*args, **kwargs)
+        return dataclasses.replace(pred, stable=False) if len(calls) == 2 else pred
+
+    monkeypatch.setattr(predictive, "fit_predictor", flaky)
+    w = _sines(5 * EPISODE)
+    runner = PredictiveRunner(_cfg("control.gain=0.4", "predictive.fit_episodes=1", "predictive.refit_episodes=0"),
+                              np.ones(12, bool), ModalLoop(w).M, w.shape[1], background=False)
+    seen = []
+    ModalLoop(w).run(runner, 5 * EPISODE, on_frame=lambda t: seen.append((runner.fit_failures, runner.fits,
+                                                                          runner.predictor is not None)))
+    assert len(calls) == 3 and runner.fit_failures == 2 and runner.fits == 1
+    assert seen[2 * EPISODE - 1][2] is False  # neither refused fit reached the loop
+    assert seen[-1][2] is True and runner.phase == "predictive"
