@@ -6,14 +6,17 @@ holds, over the evaluation window (the last frames of every run), averaged over 
 
 - residual [nm rms] and Strehl at the science wavelength, from the run's `summary.json`;
 - the residual variance ratio to the best linear controller: the lowest residual of the integrator
-  at 0.4, the best gain of the scan, modal gains and the predictor, picked per seed (same turbulence);
+  at the reference gain (0.4 by default), the best gain of the scan, modal gains and the predictor,
+  picked per seed (same turbulence);
 - the gap closed to the oracle, (r_ref^2 - r^2) / (r_ref^2 - r_oracle^2): the share of the reference's
-  residual variance above the oracle's that the controller removes, against the integrator at 0.4
+  residual variance above the oracle's that the controller removes, against the reference integrator
   and against the best linear one;
-- for PO4AO, the frames to beat the best linear controller: the first frame of the earliest episode
-  from which PO4AO's per-episode residual stays below the best linear controller's evaluation
-  residual to the end of the run (None, "not within the run", where its last episode is not below);
-- the Strehl ratio to the integrator at 0.4, and for PO4AO the paper's on-sky ratio beside it.
+- for PO4AO, the frames to beat the best linear controller: both ran on the same turbulence, so
+  episode by episode (the same frames), the first frame of the earliest episode from which PO4AO's
+  residual stays below the best linear controller's residual of that episode to the end of the run
+  (None, "not within the run", where its last episode is not below; None with a reason, "-", where
+  there is nothing to compare: no linear controller or no telemetry);
+- the Strehl ratio to the reference integrator, and for PO4AO the paper's on-sky ratio beside it.
 
 The paper: Nousiainen et al., "On-sky demonstration of reinforcement learning for adaptive optics
 control" (PO4AO on PAPYRUS at OHP), table 3.
@@ -36,7 +39,7 @@ from po4ao.common import config as config_mod
 from po4ao.common import metrics
 
 from . import figures
-from .compare import best_of, is_integrator, jsonable
+from .compare import best_of, is_integrator, is_linear, jsonable
 from .telemetry_metrics import episode_residuals, load
 
 log = logging.getLogger("po4ao.analysis")
@@ -100,22 +103,24 @@ class RunResult:
     """The run's summary.json (`po4ao.analysis.compare.compare` + the report's additions)."""
     gains: dict[str, float]
     """{label: control.gain it ran with} [-] (run.json's phases)."""
-    episodes: dict[str, list[float]] | None = None
-    """PO4AO's per-episode residual: start [frames], residual_nm_rms [nm] (None: no PO4AO run)."""
+    episodes: dict[str, dict[str, list[float]]] | None = None
+    """{label: its per-episode residual, start [frames] and residual_nm_rms [nm]} of PO4AO and the
+    linear controllers whose telemetry was read (None: none)."""
     n_controlled: int | None = None
     """Controlled KL modes [-] (for the figure)."""
     run_dir: str = ""
     """The run folder, relative to the bench folder."""
 
 
-def frames_to_beat(starts: Sequence[int], residuals: Sequence[float], threshold: float) -> int | None:
+def frames_to_beat(starts: Sequence[int], residuals: Sequence[float], threshold: float | Sequence[float]) -> int | None:
     """The first frame from which a per-episode residual stays below `threshold` to the end.
 
     Parameters
     ----------
     starts : first frame of each episode [frames], in order
     residuals : residual of each episode [nm rms]
-    threshold : the residual to beat [nm rms]
+    threshold : the residual to beat [nm rms]: one value, or one per episode (another controller's
+        residual over the same frames)
 
     Returns
     -------
@@ -123,7 +128,10 @@ def frames_to_beat(starts: Sequence[int], residuals: Sequence[float], threshold:
     the last episode is not below (or there are none): not beaten within the run.
     """
     r = np.asarray(residuals, dtype=float)
-    below = r < threshold  # NaN is not below
+    th = np.asarray(threshold, dtype=float)
+    if th.ndim and th.shape != r.shape:
+        raise ValueError(f"{th.size} thresholds for {r.size} episodes")
+    below = r < th  # NaN (either side) is not below
     if r.size == 0 or not below[-1]:
         return None
     above = np.flatnonzero(~below)
@@ -150,15 +158,34 @@ def best_linear(per: Mapping[str, Mapping[str, Any]], labels: Mapping[str, str])
     return best_of({k: per[k].get("residual_nm_rms") for k in linear}, lambda k: True)
 
 
+def beat_best_linear(run: RunResult, best: str | None) -> tuple[int | None, str | None]:
+    """(`frames_to_beat` of PO4AO's episodes against the best linear controller's episodes, the reason
+    when there is nothing to compare (else None)): both ran on the same turbulence and frames, so
+    each PO4AO episode is compared with the same frames of the best linear controller."""
+    eps = run.episodes or {}
+    if best is None:
+        return None, "no linear controller to beat"
+    cand, lin = eps.get(CANDIDATE), eps.get(best)
+    if cand is None:
+        return None, "no PO4AO telemetry"
+    if lin is None:
+        return None, f"no telemetry of {best}"
+    if list(cand["start"]) != list(lin["start"]):
+        return None, f"PO4AO's episodes are not those of {best}"
+    return frames_to_beat(cand["start"], cand["residual_nm_rms"], lin["residual_nm_rms"]), None
+
+
 def seed_rows(run: RunResult, controllers: Sequence[str] = ROWS) -> dict[str, Any]:
     """One seed's rows: {"rows": {row: {label, gain, METRICS..., modal_variance}}, "best_linear",
-    "oracle_nm_rms", "open_loop_nm_rms", "relative_peak_intensity" (integrator peak / PO4AO peak)}."""
+    "oracle_nm_rms", "open_loop_nm_rms", "relative_peak_intensity" (integrator peak / PO4AO peak),
+    "reference_gain"}. PO4AO's row also has frames_to_beat_reason (None where it was judged).
+    The reference integrator is read whether or not its row is asked for (best-gain runs it)."""
     s = run.summary
     per = s["controllers"]
     oracle = s.get("oracle_nm_rms")
     labels = row_labels(per, controllers)
     best = best_linear(per, labels)
-    ref = per.get(labels.get(REFERENCE, ""))
+    ref = per.get(REFERENCE)
     bl = per.get(best) if best else None
 
     def ratio(a: float | None, b: float | None) -> float | None:
@@ -186,13 +213,14 @@ def seed_rows(run: RunResult, controllers: Sequence[str] = ROWS) -> dict[str, An
             "frames_to_beat": None,
             "modal_variance": m.get("modal_variance"),
         }
-        if row == CANDIDATE and bl is not None and run.episodes:
-            out["frames_to_beat"] = frames_to_beat(run.episodes["start"], run.episodes["residual_nm_rms"], bl["residual_nm_rms"])
+        if row == CANDIDATE:
+            out["frames_to_beat"], out["frames_to_beat_reason"] = beat_best_linear(run, best)
         rows[row] = out
     cand = per.get(labels.get(CANDIDATE, ""))
     peak = ratio(ref and ref.get("peak_intensity"), cand and cand.get("peak_intensity"))
     return {"rows": rows, "best_linear": best, "best_linear_rows": [r for r in LINEAR_ROWS if labels.get(r) == best and best],
-            "oracle_nm_rms": oracle, "open_loop_nm_rms": s.get("open_loop_nm_rms"), "relative_peak_intensity": peak}
+            "oracle_nm_rms": oracle, "open_loop_nm_rms": s.get("open_loop_nm_rms"), "relative_peak_intensity": peak,
+            "reference_gain": run.gains.get(REFERENCE) if ref is not None else None}
 
 
 def aggregate(values: Sequence[float | None]) -> dict[str, Any]:
@@ -217,6 +245,8 @@ def scenario_table(runs: Sequence[RunResult], controllers: Sequence[str] = ROWS)
             entry[k] = aggregate([g and g[k] for g in got])
         mv = [np.asarray(g["modal_variance"], float) for g in got if g and g.get("modal_variance")]
         entry["modal_variance"] = np.mean(mv, axis=0).tolist() if mv and len({len(v) for v in mv}) == 1 else None
+        if row == CANDIDATE:
+            entry["frames_to_beat_reason"] = [g and g.get("frames_to_beat_reason") for g in got]
         rows[row] = entry
     name = runs[0].scenario if runs else ""
     sky = ON_SKY.get(name)
@@ -229,6 +259,7 @@ def scenario_table(runs: Sequence[RunResult], controllers: Sequence[str] = ROWS)
         "oracle_nm_rms": aggregate([p["oracle_nm_rms"] for p in per_seed]),
         "open_loop_nm_rms": aggregate([p["open_loop_nm_rms"] for p in per_seed]),
         "relative_peak_intensity": aggregate([p["relative_peak_intensity"] for p in per_seed]),
+        "reference_gain": next((p["reference_gain"] for p in per_seed if p["reference_gain"] is not None), None),
         "n_controlled": next((r.n_controlled for r in runs if r.n_controlled), None),
         "on_sky": None if sky is None else {"night": sky.night, "target": sky.target, "strehl_po4ao": sky.strehl_po4ao,
                                             "strehl_integrator": sky.strehl_integrator, "strehl_ratio": sky.strehl_ratio,
@@ -243,20 +274,22 @@ def scenario_table(runs: Sequence[RunResult], controllers: Sequence[str] = ROWS)
 
 def load_run(run_dir: str | Path, bench_dir: str | Path | None = None) -> RunResult:
     """A RunResult from a finished run folder: summary.json, run.json (gains, seed), config.toml
-    (controlled modes) and PO4AO's per-episode residual from telemetry/po4ao.h5 when it ran."""
+    (controlled modes) and the per-episode residual of PO4AO and of each linear controller from
+    their telemetry (frames to beat compares them episode by episode)."""
     run_dir = Path(run_dir)
     summary = json.loads((run_dir / "summary.json").read_text())
     record = json.loads((run_dir / "run.json").read_text())
     cfg = config_mod.from_toml((run_dir / "config.toml").read_text())
-    episodes = None
-    tel = run_dir / "telemetry" / f"{CANDIDATE}.h5"
-    if CANDIDATE in summary.get("controllers", {}) and tel.is_file():
-        ep = episode_residuals(load(tel), cfg.po4ao.episode_frames)
-        episodes = {"start": ep["start"].tolist(), "residual_nm_rms": ep["residual_nm_rms"].tolist()}
+    episodes = {}
+    for label in summary.get("controllers", {}):
+        tel = run_dir / "telemetry" / f"{label}.h5"
+        if (label == CANDIDATE or is_linear(label)) and tel.is_file():
+            ep = episode_residuals(load(tel), cfg.po4ao.episode_frames)
+            episodes[label] = {"start": ep["start"].tolist(), "residual_nm_rms": ep["residual_nm_rms"].tolist()}
     rel = str(run_dir.relative_to(bench_dir)) if bench_dir is not None and run_dir.is_relative_to(bench_dir) else str(run_dir)
     return RunResult(scenario=cfg.name, seed=int(cfg.plant.seed), summary=summary,
                      gains={k: float(v["gain"]) for k, v in record.get("phases", {}).items() if "gain" in v},
-                     episodes=episodes, n_controlled=cfg.control.n_controlled_modes, run_dir=rel)
+                     episodes=episodes or None, n_controlled=cfg.control.n_controlled_modes, run_dir=rel)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -302,14 +335,22 @@ def _num(a: Mapping[str, Any] | None, spec: str, scale: float = 1.0) -> str:
     return s if a.get("std") is None else f"{s} ± {format(a['std'] * scale, spec)}"
 
 
-def _frames(a: Mapping[str, Any] | None) -> str:
+def _frames(a: Mapping[str, Any] | None, reasons: Sequence[str | None] | None = None) -> str:
+    """The frames-to-beat cell: '-' where no seed had anything to compare (`reasons`, bench.json)."""
     if not a:
         return "-"
-    seeds = len(a["values"])
+    judged = sum(r is None for r in reasons) if reasons is not None else len(a["values"])
+    if judged == 0:
+        return "-"
     if a["n"] == 0:
         return "not within the run"
     text = _num(a, ".0f")
-    return text if a["n"] == seeds else f"{text} ({seeds - a['n']} of {seeds} seeds: not within the run)"
+    return text if a["n"] == judged else f"{text} ({judged - a['n']} of {judged} seeds: not within the run)"
+
+
+def reference_name(gain: float | None) -> str:
+    """The reference integrator as the tables name it: 'integrator <gain>'."""
+    return "reference integrator" if gain is None else f"integrator {gain:g}"
 
 
 def _controller_cell(row: str, entry: Mapping[str, Any]) -> str:
@@ -319,18 +360,21 @@ def _controller_cell(row: str, entry: Mapping[str, Any]) -> str:
     return f"{row} (g = {', '.join(f'{g:.2f}' for g in gains)})" if gains else row
 
 
-TABLE_HEAD = ("| controller | residual [nm rms] | Strehl at 1450 nm [%] | variance ratio to best linear | "
-              "gap closed vs integrator 0.4 [%] | gap closed vs best linear [%] | frames to beat best linear | "
-              "Strehl ratio to integrator 0.4 | on sky (paper): PO4AO / integrator Strehl |")
+def table_head(reference_gain: float | None) -> str:
+    """The table's header line, naming the reference integrator by its gain."""
+    ref = reference_name(reference_gain)
+    return ("| controller | residual [nm rms] | Strehl at 1450 nm [%] | variance ratio to best linear | "
+            f"gap closed vs {ref} [%] | gap closed vs best linear [%] | frames to beat best linear | "
+            f"Strehl ratio to {ref} | on sky (paper): PO4AO / integrator Strehl |")
 
 
 def table_lines(t: Mapping[str, Any]) -> list[str]:
     """A scenario's markdown table: one row per controller and the oracle."""
-    lines = [TABLE_HEAD, "| --- |" + " ---: |" * 8]
+    lines = [table_head(t.get("reference_gain")), "| --- |" + " ---: |" * 8]
     sky = t.get("on_sky")
     for row, e in t["rows"].items():
         paper = "-" if row != CANDIDATE else f"{sky['strehl_ratio']:.2f}" if sky else "no on-sky night"
-        frames = _frames(e["frames_to_beat"]) if row == CANDIDATE else "-"
+        frames = _frames(e["frames_to_beat"], e.get("frames_to_beat_reason")) if row == CANDIDATE else "-"
         lines.append(f"| {_controller_cell(row, e)} | {_num(e['residual_nm_rms'], '.1f')} | {_num(e['strehl_1450'], '.1f', 100)} | "
                      f"{_num(e['variance_ratio_best_linear'], '.3f')} | {_num(e['gap_closed_integrator'], '.1f', 100)} | "
                      f"{_num(e['gap_closed_best_linear'], '.1f', 100)} | {frames} | {_num(e['strehl_ratio_integrator'], '.2f')} | {paper} |")
@@ -340,17 +384,20 @@ def table_lines(t: Mapping[str, Any]) -> list[str]:
 
 def markdown(bench: Mapping[str, Any]) -> str:
     """bench.md: the protocol, then per scenario its table, the best linear pick, PO4AO against the
-    integrator at 0.4 beside the paper's on-sky numbers, and its figure; the summary figure last."""
+    reference integrator beside the paper's on-sky numbers, and its figure; the summary figure last."""
     meta = bench.get("bench", {})
+    gains = [t.get("reference_gain") for t in bench["scenarios"].values()]
+    ref = reference_name(meta.get("reference_gain", next((g for g in gains if g is not None), None)))
     lines = ["# Controller benchmark", ""]
     lines.append(
         "Each scenario x plant seed is one run folder: every controller on identical turbulence (same config, seed and "
         "frames), judged over the same evaluation window (the last frames of every run). Numbers are the mean ± sample "
-        "standard deviation over the seeds. Best linear: the lowest residual of the integrator at 0.4, the best gain of "
+        f"standard deviation over the seeds. Best linear: the lowest residual of the {ref}, the best gain of "
         "the scan, modal gains and the predictor, per seed. Gap closed: the share of the reference's residual variance "
-        "above the oracle's that a controller removes. Frames to beat: the first frame from which PO4AO's per-episode "
-        "residual stays below the best linear controller's evaluation residual to the end of the run. On sky: the "
-        "paper's table 3 (Nousiainen et al., PO4AO on PAPYRUS); night 3's integrator was DAO's, its gain tuned by hand.")
+        "above the oracle's that a controller removes. Frames to beat: episode by episode over the same frames (the "
+        "same turbulence), the first frame from which PO4AO's residual stays below the best linear controller's "
+        "residual of that episode to the end of the run (\"-\": nothing to compare, the reason in bench.json). On sky: "
+        "the paper's table 3 (Nousiainen et al., PO4AO on PAPYRUS); night 3's integrator was DAO's, its gain tuned by hand.")
     if meta:
         lines += [""] + [f"- {k}: `{v}`" if k == "command" else f"- {k}: {v}" for k, v in meta.items()]
     for name, t in bench["scenarios"].items():
@@ -363,9 +410,9 @@ def markdown(bench: Mapping[str, Any]) -> str:
         lines += ["", "Best linear controller: " + "; ".join(f"`{k}` (seed {', '.join(v)})" for k, v in picks.items())
                   + f". Open loop {_num(t['open_loop_nm_rms'], '.1f')} nm rms."]
         cand = t["rows"].get(CANDIDATE)
-        if cand is not None and REFERENCE in t["rows"]:
+        if cand is not None and cand["strehl_ratio_integrator"]["n"]:
             sky = t.get("on_sky")
-            text = (f"PO4AO / integrator at 0.4: Strehl ratio {_num(cand['strehl_ratio_integrator'], '.2f')}, integrator's "
+            text = (f"PO4AO / {reference_name(t.get('reference_gain'))}: Strehl ratio {_num(cand['strehl_ratio_integrator'], '.2f')}, integrator's "
                     f"relative peak intensity {_num(t['relative_peak_intensity'], '.2f')}")
             text += (f"; on sky ({sky['night']}, {sky['target']}, {sky['integrator']}): Strehl {100 * sky['strehl_po4ao']:.1f} % "
                      f"vs {100 * sky['strehl_integrator']:.1f} %, ratio {sky['strehl_ratio']:.2f}, relative peak intensity "
@@ -380,7 +427,7 @@ def markdown(bench: Mapping[str, Any]) -> str:
     if fig:
         lines += ["", "## Across scenarios", "", f"![summary]({fig})", "",
                   f"*Residual variance ratio to the best linear controller (dashed: PO4AO's aim {VARIANCE_AIM}) and gap "
-                  f"closed to the oracle against the integrator at 0.4 (dashed: aim {100 * GAP_AIM:.0f} %), mean over seeds "
+                  f"closed to the oracle against the {ref} (dashed: aim {100 * GAP_AIM:.0f} %), mean over seeds "
                   "with the spread as error bars.*"]
     for name, err in bench.get("figures_failed", {}).items():
         lines += ["", f"Figure {name} failed: {err}"]
@@ -397,8 +444,9 @@ def modes_figure(table: Mapping[str, Any], path: Path) -> Path:
 
 def summary_figure(tables: Mapping[str, Mapping[str, Any]], path: Path) -> Path:
     """Grouped bars per scenario: variance ratio to the best linear controller (top) and gap closed
-    against the integrator at 0.4 (bottom), each controller a colour, the seeds' spread as error bars."""
+    against the reference integrator (bottom), each controller a colour, the seeds' spread as error bars."""
     names = list(tables)
+    ref = reference_name(next((t["reference_gain"] for t in tables.values() if t.get("reference_gain") is not None), None))
     rows = [r for r in ROWS if any(r in t["rows"] for t in tables.values())]
     col = figures.colours(rows)
     fig = Figure(figsize=(max(7.0, 1.6 * len(names) + 3), 7), layout="constrained")
@@ -406,7 +454,7 @@ def summary_figure(tables: Mapping[str, Mapping[str, Any]], path: Path) -> Path:
     width = 0.8 / max(len(rows), 1)
     x = np.arange(len(names))
     for ax, key, scale, aim, ylabel in ((axes[0], "variance_ratio_best_linear", 1.0, VARIANCE_AIM, "variance ratio to best linear"),
-                                        (axes[1], "gap_closed_integrator", 100.0, 100 * GAP_AIM, "gap closed vs integrator 0.4 [%]")):
+                                        (axes[1], "gap_closed_integrator", 100.0, 100 * GAP_AIM, f"gap closed vs {ref} [%]")):
         for i, row in enumerate(rows):
             agg = [tables[n]["rows"].get(row, {}).get(key) or {} for n in names]
             mean = np.array([np.nan if a.get("mean") is None else a["mean"] * scale for a in agg])
@@ -424,5 +472,5 @@ def summary_figure(tables: Mapping[str, Mapping[str, Any]], path: Path) -> Path:
     return path
 
 
-__all__ = ["LINEAR_ROWS", "ON_SKY", "OnSky", "ROWS", "RunResult", "aggregate", "bench_tables", "best_linear",
-           "frames_to_beat", "load_run", "markdown", "row_labels", "scenario_table", "seed_rows", "write_bench"]
+__all__ = ["LINEAR_ROWS", "ON_SKY", "OnSky", "ROWS", "RunResult", "aggregate", "beat_best_linear", "bench_tables", "best_linear",
+           "frames_to_beat", "load_run", "markdown", "reference_name", "row_labels", "scenario_table", "seed_rows", "write_bench"]

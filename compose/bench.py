@@ -9,20 +9,23 @@ Then `po4ao.analysis.bench` writes the tables and figures at the bench folder's 
     bench.json, bench.md, figures/*.png       the tables (one per scenario) and figures
     <scenario>-seed<N>/                        one run folder per scenario x seed (see po4ao.compose.run)
 
-Resumable: run again with the same --out (and the same protocol) and a run folder whose summary has
-every controller is not rerun; one interrupted keeps its phases that ran to the end and runs the
-rest. Ctrl-C (or SIGTERM) stops everything cleanly and exits 130; a child dying exits 1.
+Resumable: run again with the same --out (and the same protocol: config, frames, reference gain,
+pacing, learner device) and a run folder whose summary has every controller is not rerun; one
+interrupted keeps its phases that ran to the end with the planned controller and gain, and runs the
+rest afresh (`Experiment.run_phase` deletes a rerun phase's old checkpoint, summaries, telemetry). Ctrl-C (or SIGTERM) stops everything cleanly and exits 130; a child dying exits 1.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import shutil
 import sys
 import time
 import tomllib
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,7 +37,7 @@ from po4ao.common.service.options import add_options, options_from_args
 from po4ao.analysis.bench import BEST_GAIN, LINEAR_ROWS, ROWS, RunResult, load_run, write_bench
 
 from .children import ChildFailed
-from .run import DEFAULT_SCAN, INTEGRATOR, Experiment, RunOptions, phases, plan_frames
+from .run import DEFAULT_SCAN, INTEGRATOR, Experiment, Phase, RunOptions, phases, plan_frames
 
 log = logging.getLogger("po4ao.compose")
 
@@ -143,14 +146,22 @@ def config_differences(a: str, b: str) -> list[str]:
     return sorted(k for k in fa.keys() | fb.keys() if fa.get(k, ...) != fb.get(k, ...))
 
 
-def resume_state(run_dir: Path, config_toml: str, labels: list[str], frames: int, eval_from: int) -> Resume:
+RESUME_OPTIONS = ("reference_gain", "paced", "learner_device")
+"""The run options (RunOptions fields) a run folder's phases depend on beyond its config, frames and
+labels: a folder that ran with other values is another protocol."""
+
+
+def resume_state(run_dir: Path, config_toml: str, planned: Sequence[Phase], frames: int, eval_from: int,
+                 options: Mapping[str, Any]) -> Resume:
     """Whether the run folder `run_dir` is to be run, rerun in part, left as it is, or is another protocol.
 
     Parameters
     ----------
     config_toml : the effective config the run is to have (its config.toml) [TOML text]
-    labels : the phases' labels the run is to have
+    planned : the phases the run is to have (`po4ao.compose.run.phases`)
     frames, eval_from : frames per controller and first frame of the evaluation window [frames]
+    options : the run options it is to have (dataclasses.asdict of its RunOptions); those of
+        RESUME_OPTIONS must equal run.json's
     """
     record_path = run_dir / "run.json"
     if not record_path.is_file():
@@ -168,6 +179,12 @@ def resume_state(run_dir: Path, config_toml: str, labels: list[str], frames: int
     if (record.get("frames"), record.get("eval_from")) != (frames, eval_from):
         return Resume("conflict", reason=f"{record_path}: {record.get('frames')} frames, evaluation from "
                       f"{record.get('eval_from')}; this bench: {frames}, from {eval_from}")
+    ran = record.get("options") or {}
+    differ = [f"--{k.replace('_', '-')} {ran.get(k, 'unrecorded')} (this bench: {options.get(k)})"
+              for k in RESUME_OPTIONS if ran.get(k, ...) != options.get(k)]
+    if differ:
+        return Resume("conflict", reason=f"{record_path} ran with other options: {', '.join(differ)}")
+    labels = [ph.label for ph in planned]
     try:
         summary = json.loads((run_dir / "summary.json").read_text())
         if set(labels) <= set(summary.get("controllers", {})) and summary.get("frames") == frames \
@@ -176,8 +193,15 @@ def resume_state(run_dir: Path, config_toml: str, labels: list[str], frames: int
     except (OSError, ValueError):
         pass
     phases_rec = record.get("phases", {})
-    keep = {k: rec for k in labels if (rec := phases_rec.get(k)) and rec.get("exits") and not any(rec["exits"].values())
-            and (run_dir / "telemetry" / f"{k}.h5").is_file()}
+
+    def finished(ph: Phase) -> bool:
+        rec = phases_rec.get(ph.label)
+        return bool(rec and rec.get("exits") and not any(rec["exits"].values())
+                    and rec.get("controller") == ph.controller and rec.get("gain") is not None
+                    and abs(float(rec["gain"]) - ph.gain) < 1e-9
+                    and (run_dir / "telemetry" / f"{ph.label}.h5").is_file())
+
+    keep = {ph.label: phases_rec[ph.label] for ph in planned if finished(ph)}
     return Resume("partial", keep, reason=f"{len(keep)} of {len(labels)} controllers ran to the end")
 
 
@@ -188,13 +212,16 @@ class Bench:
                  argv: list[str] | None = None):
         self.opts, self.out, self.progress, self.argv = opts, out, progress, argv
         self.ropts = run_options(opts)
-        self.labels = [ph.label for ph in phases(self.ropts)]
+        self.phases = phases(self.ropts)
+        self.labels = [ph.label for ph in self.phases]
         self.planned = plan(opts, out, list(overrides))
         self.stop = None
         self.results: dict[Path, RunResult] = {}
 
     def decisions(self) -> list[tuple[Planned, Resume]]:
-        return [(p, resume_state(p.run_dir, config_mod.to_toml(p.cfg), self.labels, p.frames, p.eval_from)) for p in self.planned]
+        options = dataclasses.asdict(self.ropts)
+        return [(p, resume_state(p.run_dir, config_mod.to_toml(p.cfg), self.phases, p.frames, p.eval_from, options))
+                for p in self.planned]
 
     def meta(self) -> dict[str, Any]:
         return {"command": " ".join(self.argv or []), "scenarios": list(dict.fromkeys(p.scenario for p in self.planned)),
@@ -340,4 +367,4 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["BenchOptions", "Bench", "DEFAULT_SCENARIOS", "Resume", "build_parser", "main", "plan", "resume_state", "run_options"]
+__all__ = ["BenchOptions", "Bench", "DEFAULT_SCENARIOS", "RESUME_OPTIONS", "Resume", "build_parser", "main", "plan", "resume_state", "run_options"]

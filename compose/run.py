@@ -164,7 +164,24 @@ class Experiment:
         return self.out / "telemetry" / f"{label}.h5"
 
     # -- one controller ------------------------------------------------------------------------------
+    SERVICES = ("plant", "actor", "learner")
+    """The services whose files a phase writes under services/ (summary_json <service>-<label>.json)."""
+
+    def clear_phase(self, label: str) -> None:
+        """Delete what an earlier run of phase `label` left in this folder: its learner checkpoint
+        (the learner would resume from it: PO4AO trained on top of the interrupted run), the
+        services' summaries and its telemetry, so that the phase starts afresh and nothing of the
+        old run is read as the new one's."""
+        svc = self.out / "services"
+        for path in (svc / f"learner-{label}.ckpt", *(svc / f"{s}-{label}.json" for s in self.SERVICES),
+                     *svc.glob(f".learner-{label}.ckpt.*.tmp"), self.telemetry_path(label)):
+            path.unlink(missing_ok=True)
+
     def run_phase(self, ph: Phase) -> dict[str, Any]:
+        """Run one controller as fresh processes (the phase's files of an earlier run deleted first:
+        done here, where the files are named, so that `po4ao run` into a used folder and a resumed
+        bench both get it)."""
+        self.clear_phase(ph.label)
         out, loop = self.out, self.loop
         ep = plant_endpoint()
         connect = [ep, *self.opts.connect]
@@ -346,7 +363,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.controllers:
         opts.controllers = list(args.controllers)
     if not phases(opts):
-        print("po4ao run: --skip-integrator and --skip-po4ao leave nothing to run", file=sys.stderr)
+        print(f"po4ao run: {nothing_to_run(opts)}", file=sys.stderr)
         return 2
     if opts.loop:
         try:
@@ -387,6 +404,14 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def nothing_to_run(opts: RunOptions) -> str:
+    """Why `phases(opts)` is empty, in the options' own terms."""
+    skips = [f"--skip-{name}" for name, on in ((INTEGRATOR, opts.skip_integrator), (PO4AO, opts.skip_po4ao)) if on]
+    if opts.controllers:
+        return f"--controllers {' '.join(opts.controllers)} with {' and '.join(skips)} leaves nothing to run"
+    return f"{' and '.join(skips)} leave nothing to run"
+
+
 def format_summary(summary: dict[str, Any]) -> str:
     lines = []
     for label, c in summary.get("controllers", {}).items():
@@ -401,4 +426,4 @@ def format_summary(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["DEFAULT_SCAN", "INTEGRATOR", "PO4AO", "Phase", "RunOptions", "Experiment", "build_parser", "main", "plan_frames", "phases"]
+__all__ = ["DEFAULT_SCAN", "INTEGRATOR", "PO4AO", "Phase", "RunOptions", "Experiment", "build_parser", "main", "nothing_to_run", "plan_frames", "phases"]

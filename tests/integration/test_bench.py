@@ -39,6 +39,18 @@ def finish(proc: subprocess.Popen, timeout: float) -> tuple[int, str, str]:
     return proc.returncode, out, err
 
 
+def wait_for(read, proc: subprocess.Popen, timeout: float):
+    """read()'s first value that is not None, or None once `proc` has exited or `timeout` [s] passed.
+    Between reads it waits on the process itself (0.2 s), so an exiting bench ends the wait at once."""
+    deadline = time.monotonic() + timeout
+    while (value := read()) is None and proc.poll() is None and time.monotonic() < deadline:
+        try:
+            proc.wait(timeout=0.2)
+        except subprocess.TimeoutExpired:
+            pass
+    return value
+
+
 def _cells(md: str, row: str) -> list[str]:
     line = next(ln for ln in md.splitlines() if ln.startswith(f"| {row}"))
     return [c.strip() for c in line.strip("|").split("|")]
@@ -50,15 +62,16 @@ def test_bench_on_tiny_interrupts_resumes_and_fills_the_table(tmp_path):
     run_dir = out / "tiny-seed1"
     # Ctrl-C once the first controller's services are up: exit 130, every child stopped
     proc = bench(out)
-    deadline = time.monotonic() + 180
-    children = {}
-    while time.monotonic() < deadline and proc.poll() is None and len(children) < 2:
+
+    def integrator_children() -> dict | None:
         try:
             children = json.loads((run_dir / "run.json").read_text())["phases"]["integrator"]["children"]
         except (OSError, ValueError, KeyError):
-            pass
-        time.sleep(0.2)  # polling a file the bench writes, with a deadline
-    assert len(children) == 2, finish(proc, 5)
+            return None
+        return children if len(children) == 2 else None
+
+    children = wait_for(integrator_children, proc, 180)
+    assert children is not None, finish(proc, 5)
     proc.send_signal(signal.SIGINT)
     rc, _, err = finish(proc, 60)
     assert rc == 130, err[-3000:]

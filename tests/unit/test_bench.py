@@ -4,6 +4,7 @@ markdown table, which run folders are rerun, and the phases each run folder gets
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -11,11 +12,11 @@ from pathlib import Path
 import pytest
 
 from po4ao.analysis.bench import (ON_SKY, RunResult, aggregate, frames_to_beat, markdown, row_labels, scenario_table,
-                                  seed_rows, write_bench)
+                                  seed_rows, table_head, write_bench)
 from po4ao.analysis.compare import best_of, is_linear, table_order
 from po4ao.common import config as config_mod
 from po4ao.compose.bench import BenchOptions, Resume, plan, resume_state, run_options
-from po4ao.compose.run import RunOptions, phases
+from po4ao.compose.run import Phase, RunOptions, phases
 
 STARTS = [0, 200, 400, 600, 800, 1000]
 
@@ -32,21 +33,38 @@ def test_frames_to_beat_is_the_first_frame_from_which_the_residual_stays_below(r
     assert frames_to_beat(STARTS[:len(residuals)], residuals, threshold) == expected
 
 
+def test_frames_to_beat_episode_by_episode_against_another_controllers_episodes():
+    """PO4AO against the best linear controller over the same frames: below in episode 0, 1, above in
+    2 (3.4 vs 3.0), below from 3 on (3.6 vs 3.7, ...): 600. Against that controller's mean of the
+    last three episodes (3.37) it would be 800 (3.6 above it)."""
+    po4ao, linear = [6.0, 5.0, 3.4, 3.6, 3.2, 3.0], [7.0, 6.0, 3.0, 3.7, 3.3, 3.1]
+    assert frames_to_beat(STARTS, po4ao, linear) == 600
+    assert frames_to_beat(STARTS, po4ao, sum(linear[3:]) / 3) == 800
+    assert frames_to_beat(STARTS, po4ao, [*linear[:5], float("nan")]) is None  # NaN is not beaten
+    with pytest.raises(ValueError, match="thresholds"):
+        frames_to_beat(STARTS, po4ao, linear[:5])
+
+
 def _m(residual: float, strehl: float, peak: float | None = None, modes: list[float] | None = None) -> dict:
     return {"residual_nm_rms": residual, "strehl_1450": strehl, "peak_intensity": peak if peak is not None else strehl / 5,
             "modal_variance": modes or [residual**2 / 2, residual**2 / 2]}
 
 
 def _run(seed: int = 1, *, scale: float = 1.0, episodes: list[float] | None = None, drop: tuple[str, ...] = (),
-         scenario: str = "papyrus-night2-hd177809") -> RunResult:
+         scenario: str = "papyrus-night2-hd177809", linear: dict[str, list[float]] | None = None,
+         reference_gain: float = 0.4) -> RunResult:
+    """Each linear controller's episodes at its evaluation residual unless `linear` gives them."""
     per = {"integrator": _m(5.0 * scale, 0.30, 0.04), "integrator-g0.60": _m(4.0 * scale, 0.40),
            "modal-gains": _m(3.5 * scale, 0.45), "predictive": _m(3.8 * scale, 0.42), "po4ao": _m(3.0 * scale, 0.50, 0.08)}
     per = {k: v for k, v in per.items() if k not in drop}
     summary = {"controllers": per, "oracle_nm_rms": 2.0 * scale, "open_loop_nm_rms": 50.0, "frames": 1200, "stats_from": 800}
-    return RunResult(scenario=scenario, seed=seed, summary=summary, gains={"integrator": 0.4, "integrator-g0.60": 0.6,
-                     "modal-gains": 0.4, "predictive": 0.4, "po4ao": 0.4},
-                     episodes={"start": STARTS, "residual_nm_rms": episodes or [6.0, 5.0, 3.4, 3.6, 3.2, 3.0]},
-                     n_controlled=2, run_dir=f"{scenario}-seed{seed}")
+    eps = {k: {"start": STARTS, "residual_nm_rms": (linear or {}).get(k, [m["residual_nm_rms"]] * len(STARTS))}
+           for k, m in per.items() if k != "po4ao"}
+    if "po4ao" in per:
+        eps["po4ao"] = {"start": STARTS, "residual_nm_rms": episodes or [6.0, 5.0, 3.4, 3.6, 3.2, 3.0]}
+    return RunResult(scenario=scenario, seed=seed, summary=summary, gains={"integrator": reference_gain, "integrator-g0.60": 0.6,
+                     "modal-gains": reference_gain, "predictive": reference_gain, "po4ao": reference_gain},
+                     episodes=eps, n_controlled=2, run_dir=f"{scenario}-seed{seed}")
 
 
 def test_one_seed_best_linear_pick_ratios_gaps_and_frames_to_beat():
@@ -66,6 +84,36 @@ def test_one_seed_best_linear_pick_ratios_gaps_and_frames_to_beat():
     assert rows["modal-gains"]["variance_ratio_best_linear"] == pytest.approx(1.0)
     assert rows["integrator"]["frames_to_beat"] is None  # only PO4AO's learning is timed
     assert s["relative_peak_intensity"] == pytest.approx(0.04 / 0.08)  # paper table 3: integrator / PO4AO
+    assert p["frames_to_beat_reason"] is None
+
+
+def test_frames_to_beat_compares_with_the_best_linear_controllers_own_episodes():
+    """modal-gains (the best linear, 3.5 nm over the window) ran the same frames: its episodes
+    7, 6, 3.0, 3.7, 3.3, 3.1 against PO4AO's 6, 5, 3.4, 3.6, 3.2, 3.0: below for good from episode 3."""
+    run = _run(linear={"modal-gains": [7.0, 6.0, 3.0, 3.7, 3.3, 3.1]})
+    p = seed_rows(run)["rows"]["po4ao"]
+    assert p["frames_to_beat"] == 600 and p["frames_to_beat_reason"] is None
+
+
+def test_the_reference_integrator_fills_its_columns_when_only_best_gain_is_asked():
+    """best-gain runs the integrator at the reference gain too: the gaps and ratios against it are there."""
+    s = seed_rows(_run(), ["best-gain", "po4ao"])
+    assert list(s["rows"]) == ["best-gain", "po4ao"]
+    p = s["rows"]["po4ao"]
+    assert p["gap_closed_integrator"] == pytest.approx((25 - 9) / (25 - 4))
+    assert p["strehl_ratio_integrator"] == pytest.approx(0.5 / 0.3)
+    assert s["rows"]["best-gain"]["gap_closed_integrator"] == pytest.approx((25 - 16) / (25 - 4))
+    assert s["relative_peak_intensity"] == pytest.approx(0.04 / 0.08) and s["reference_gain"] == 0.4
+    md = markdown({"scenarios": {"tiny": scenario_table([_run(scenario="tiny")], ["best-gain", "po4ao"])}, "figures": {}})
+    assert all(c != "-" for c in _cells(md, "po4ao")[:8]) and "PO4AO / integrator 0.4: Strehl ratio 1.67" in md
+
+
+def test_the_tables_name_the_reference_integrator_by_its_gain():
+    t = scenario_table([_run(reference_gain=0.3)])
+    assert t["reference_gain"] == 0.3
+    md = markdown({"bench": {"reference_gain": 0.3}, "scenarios": {"papyrus-night2-hd177809": t}, "figures": {}})
+    assert table_head(0.3) in md and "vs integrator 0.3 [%]" in md and "Strehl ratio to integrator 0.3 |" in md
+    assert "0.4" not in table_head(0.3) and "integrator 0.4" not in md.replace("Python integrator, gain 0.4", "")
 
 
 def test_best_gain_is_the_reference_when_it_is_the_best_of_the_scan_and_only_asked_rows_compete():
@@ -85,6 +133,20 @@ def test_without_a_linear_controller_the_ratios_are_none_not_a_crash():
     p = s["rows"]["po4ao"]
     assert s["best_linear"] is None
     assert p["variance_ratio_best_linear"] is None and p["gap_closed_integrator"] is None and p["frames_to_beat"] is None
+    assert p["frames_to_beat_reason"] == "no linear controller to beat"
+
+
+def test_frames_to_beat_is_a_dash_with_its_reason_when_there_is_nothing_to_beat():
+    alone = _run(drop=("integrator", "integrator-g0.60", "modal-gains", "predictive"))
+    no_telemetry = _run()
+    no_telemetry.episodes = None
+    for run, reason in ((alone, "no linear controller to beat"), (no_telemetry, "no PO4AO telemetry")):
+        t = scenario_table([run], ["modal-gains", "po4ao"])
+        assert t["rows"]["po4ao"]["frames_to_beat_reason"] == [reason]
+        assert _cells(markdown({"scenarios": {"tiny": t}, "figures": {}}), "po4ao")[6] == "-"
+    # one seed judged (not beaten), one with nothing to compare: "not within the run", of the judged seed
+    t = scenario_table([_run(1, episodes=[9] * 6), no_telemetry])
+    assert _cells(markdown({"scenarios": {"tiny": t}, "figures": {}}), "po4ao")[6] == "not within the run"
 
 
 def test_mean_and_spread_over_seeds():
@@ -173,14 +235,21 @@ def test_bench_rows_map_to_the_run_phases():
 
 
 LABELS = ["integrator", "integrator-g0.60", "po4ao"]
+ROPTS = RunOptions(gain_scan=[0.6])
+PHASES = phases(ROPTS)
+OPTIONS = dataclasses.asdict(ROPTS)
+assert [ph.label for ph in PHASES] == LABELS
 
 
-def _folder(path, cfg_toml: str, *, frames=1200, eval_from=800, summary_labels=LABELS, exits=None, telemetry=LABELS):
+def _folder(path, cfg_toml: str, *, frames=1200, eval_from=800, summary_labels=LABELS, exits=None, telemetry=LABELS,
+            options=OPTIONS, ran=None):
+    """A run folder as Experiment leaves it; `ran` {label: (controller, gain)} where it differs from PHASES."""
     path.mkdir(parents=True)
     (path / "config.toml").write_text(cfg_toml)
     exits = exits if exits is not None else {k: {"plant": 0, "actor": 0} for k in LABELS}
-    (path / "run.json").write_text(json.dumps({"frames": frames, "eval_from": eval_from, "phases": {
-        k: ({"gain": 0.4} | ({"exits": e} if e is not None else {})) for k, e in exits.items()}}))
+    ran = {ph.label: (ph.controller, ph.gain) for ph in PHASES} | (ran or {})
+    (path / "run.json").write_text(json.dumps({"frames": frames, "eval_from": eval_from, "options": options, "phases": {
+        k: ({"controller": ran[k][0], "gain": ran[k][1]} | ({"exits": e} if e is not None else {})) for k, e in exits.items()}}))
     if summary_labels is not None:
         (path / "summary.json").write_text(json.dumps({"controllers": {k: {} for k in summary_labels},
                                                        "frames": frames, "stats_from": eval_from}))
@@ -192,7 +261,7 @@ def _folder(path, cfg_toml: str, *, frames=1200, eval_from=800, summary_labels=L
 
 def test_resume_decisions(tmp_path):
     toml = config_mod.to_toml(config_mod.load("tiny"))
-    state = lambda p: resume_state(p, toml, LABELS, 1200, 800)  # noqa: E731
+    state = lambda p: resume_state(p, toml, PHASES, 1200, 800, OPTIONS)  # noqa: E731
     assert state(tmp_path / "absent") == Resume("new")
     assert state(_folder(tmp_path / "done", toml)).status == "done"
     # interrupted in PO4AO: the integrators ran to the end and are kept; PO4AO (no exits) is rerun
@@ -200,7 +269,8 @@ def test_resume_decisions(tmp_path):
                       exits={"integrator": {"plant": 0}, "integrator-g0.60": {"plant": 0}, "po4ao": None}))
     assert r.status == "partial" and set(r.keep) == {"integrator", "integrator-g0.60"}
     # a summary without every controller asked for (predictive added): rerun, keeping what ran
-    r = resume_state(_folder(tmp_path / "more", toml), toml, [*LABELS, "predictive"], 1200, 800)
+    more = phases(RunOptions(gain_scan=[0.6], controllers=["integrator", "predictive", "po4ao"]))
+    r = resume_state(_folder(tmp_path / "more", toml), toml, more, 1200, 800, OPTIONS)
     assert r.status == "partial" and set(r.keep) == set(LABELS)
     # a phase that failed, or whose telemetry is gone, is not kept
     r = state(_folder(tmp_path / "bad", toml, summary_labels=None, telemetry=["integrator"],
@@ -210,6 +280,67 @@ def test_resume_decisions(tmp_path):
     r = state(_folder(tmp_path / "cfg", toml.replace("seed = 1", "seed = 5")))
     assert r.status == "conflict" and "plant.seed" in r.reason
     assert state(_folder(tmp_path / "frames", toml, frames=2400)).status == "conflict"
+
+
+@pytest.mark.parametrize("option, value, named", [
+    ("reference_gain", 0.5, "--reference-gain"), ("paced", False, "--paced"), ("learner_device", "cuda", "--learner-device")])
+def test_resume_refuses_a_folder_run_with_other_run_options(tmp_path, option, value, named):
+    """Another --reference-gain / --paced / --learner-device is another protocol, even with a complete summary."""
+    toml = config_mod.to_toml(config_mod.load("tiny"))
+    r = resume_state(_folder(tmp_path / "f", toml, options=OPTIONS | {option: value}), toml, PHASES, 1200, 800, OPTIONS)
+    assert r.status == "conflict" and named in r.reason, r
+    # the folder's own options: done
+    assert resume_state(tmp_path / "f", toml, PHASES, 1200, 800, OPTIONS | {option: value}).status == "done"
+    # a record without options (made before they were recorded) is not taken for this protocol
+    r = resume_state(_folder(tmp_path / "old", toml, options=None), toml, PHASES, 1200, 800, OPTIONS)
+    assert r.status == "conflict" and "unrecorded" in r.reason
+
+
+def test_resume_keeps_a_phase_only_if_it_ran_the_planned_controller_and_gain(tmp_path):
+    toml = config_mod.to_toml(config_mod.load("tiny"))
+    r = resume_state(_folder(tmp_path / "f", toml, summary_labels=None,
+                             ran={"integrator": ("integrator", 0.5), "integrator-g0.60": ("modal-gains", 0.6)}),
+                     toml, PHASES, 1200, 800, OPTIONS)
+    assert r.status == "partial" and set(r.keep) == {"po4ao"}
+
+
+def test_a_rerun_phase_starts_without_the_interrupted_runs_checkpoint_and_summaries(tmp_path, monkeypatch):
+    """Experiment.run_phase deletes the phase's learner checkpoint (the learner would resume PO4AO from
+    it), its services' summaries and telemetry before it starts anything; other phases' files stay."""
+    import po4ao.compose.run as run_mod
+
+    svc = tmp_path / "services"
+    (tmp_path / "telemetry").mkdir()
+    svc.mkdir()
+    stale = [svc / "learner-po4ao.ckpt", svc / ".learner-po4ao.ckpt.abc.tmp", svc / "learner-po4ao.json",
+             svc / "plant-po4ao.json", svc / "actor-po4ao.json", tmp_path / "telemetry" / "po4ao.h5"]
+    other = [svc / "plant-integrator.json", svc / "actor-integrator.json", tmp_path / "telemetry" / "integrator.h5"]
+    for f in stale + other:
+        f.write_text("old")
+    seen = {}
+
+    class Started(Exception):
+        pass
+
+    def endpoint():  # the first thing run_phase starts: stop there, noting what is left
+        seen.update({f.name: f.exists() for f in stale + other})
+        raise Started
+
+    monkeypatch.setattr(run_mod, "plant_endpoint", endpoint)
+    exp = run_mod.Experiment(config_mod.load("tiny"), RunOptions(), tmp_path, progress=False)
+    with pytest.raises(Started):
+        exp.run_phase(Phase("po4ao", "po4ao", 0.4))
+    assert seen == {f.name: f in other for f in stale + other}
+
+
+def test_po4ao_run_says_what_leaves_nothing_to_run(capsys):
+    from po4ao.compose import run as run_mod
+
+    assert run_mod.main(["--scenario", "tiny", "--controllers", "po4ao", "--skip-po4ao"]) == 2
+    err = capsys.readouterr().err
+    assert "--controllers po4ao with --skip-po4ao leaves nothing to run" in err, err
+    assert run_mod.main(["--scenario", "tiny", "--skip-integrator", "--skip-po4ao"]) == 2
+    assert "--skip-integrator and --skip-po4ao leave nothing to run" in capsys.readouterr().err
 
 
 def test_a_resumed_run_folder_keeps_its_finished_phases_and_the_bench_reads_it(tmp_path):
@@ -239,13 +370,17 @@ def test_a_resumed_run_folder_keeps_its_finished_phases_and_the_bench_reads_it(t
     (out / "config.toml").write_text(toml)
     done = {"exits": {"plant": 0, "actor": 0}}
     (out / "run.json").write_text(json.dumps({"frames": T, "eval_from": 1000, "phases": {
-        "integrator": {"gain": 0.4, **done}, "integrator-g0.60": {"gain": 0.6, **done}, "po4ao": {"gain": 0.4, **done}}}))
+        "integrator": {"controller": "integrator", "gain": 0.4, **done},
+        "integrator-g0.60": {"controller": "integrator", "gain": 0.6, **done},
+        "po4ao": {"controller": "po4ao", "gain": 0.4, **done}}}))
     labels = ["integrator", "integrator-g0.60", "po4ao"]
-    r = resume_state(out, toml, labels, T, 1000)
+    ropts = dataclasses.asdict(opts)
+    (out / "run.json").write_text(json.dumps(json.loads((out / "run.json").read_text()) | {"options": ropts}))
+    r = resume_state(out, toml, phases(opts), T, 1000, ropts)
     assert r.status == "partial" and set(r.keep) == set(labels)  # no summary yet
     summary = Experiment(cfg, opts, out, progress=False, keep=r.keep).run()
     assert set(summary["controllers"]) == set(labels) and summary["best_linear"] == "integrator-g0.60"
-    assert resume_state(out, toml, labels, T, 1000).status == "done"
+    assert resume_state(out, toml, phases(opts), T, 1000, ropts).status == "done"
     run = load_run(out, tmp_path)
     assert (run.scenario, run.seed, run.run_dir, run.gains["integrator-g0.60"]) == ("synthetic", 7, "synthetic-seed7", 0.6)
     row = seed_rows(run, ["integrator", "best-gain", "po4ao"])["rows"]["po4ao"]
