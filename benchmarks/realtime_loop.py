@@ -44,7 +44,7 @@ import time
 from pathlib import Path
 
 from machine import cpu_name, cpu_record
-from services import argv_for, fifo_permitted, wait_for
+from services import argv_for, config_toml, fifo_permitted, wait_for
 
 from po4ao.common import config
 from po4ao.actor.options import ActorOptions
@@ -58,10 +58,10 @@ def one_size(args, history: int, filters: int, out: Path, python: Path, spin_wai
     sets = [f"loop.loop_hz={args.hz}", "plant.mode=realtime", f"po4ao.history={history}", f"po4ao.filters={filters}",
             f"po4ao.warmup_episodes={args.warmup_episodes}", f"po4ao.pretrain_cycles={args.pretrain_cycles}",
             f"po4ao.guard_factor={args.guard_factor}"]
-    cfg = config.load(args.scenario, sets)
+    config.load(args.scenario, sets)  # a bad --set fails here, before any process starts
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.toml"
-    cfg_path.write_text(config.to_toml(cfg))
+    cfg_path.write_text(config_toml(python, args.scenario, sets))  # by the checkout that runs it: its own schema
     cpus = sorted(os.sched_getaffinity(0))
     actor_cpu, plant_cpu = cpus[0], cpus[min(1, len(cpus) - 1)]
     learner_cpu = cpus[2] if len(cpus) >= 3 else plant_cpu

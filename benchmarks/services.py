@@ -4,6 +4,7 @@ checkout's venv), waiting on the children, and whether SCHED_FIFO is permitted."
 from __future__ import annotations
 
 import os
+import subprocess
 import time
 from pathlib import Path
 
@@ -29,6 +30,15 @@ def wait_for(pred, timeout_s: float, children: Children, what: str) -> None:
         if time.monotonic() > deadline:
             raise TimeoutError(f"{what}: not reached in {timeout_s:.0f} s")
         time.sleep(0.2)
+
+
+def config_toml(python: Path, scenario: str, sets: list[str]) -> str:
+    """The effective config as TOML, written by `python`'s checkout (`po4ao config`): a checkout of
+    another commit reads only the sections its own schema has."""
+    argv = [str(python.parent / "po4ao"), "config", "--scenario", scenario]
+    for s in sets:
+        argv += ["--set", s]
+    return subprocess.run(argv, capture_output=True, text=True, check=True, timeout=120).stdout
 
 
 def argv_for(python: Path, service: str, *args, **kwargs) -> list[str]:
