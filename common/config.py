@@ -233,6 +233,9 @@ class PlantConfig:
     """Fault injection: share of the actor's commands the plant discards as if late, in bursts (seeded by plant.seed; lockstep and realtime) [-]."""
     inject_drop_burst: int = 1
     """Fault injection: the longest burst of discarded commands; each burst is 1 .. this many frames [frames]."""
+    # -- plant backend (OOPAO plant) --
+    backend: str = "native"
+    """The optical model: 'native' (the plant's own simulation) or 'oopao' (OOPAO's, pip install po4ao[oopao])."""
 
 
 @dataclass
@@ -328,6 +331,8 @@ class Config:
             raise ConfigError(f"plant.inject_drop_fraction must be in [0, 1), not {self.plant.inject_drop_fraction}")
         if self.plant.inject_drop_burst < 1:
             raise ConfigError(f"plant.inject_drop_burst must be >= 1, not {self.plant.inject_drop_burst}")
+        if self.plant.backend not in ("native", "oopao"):  # plant backend (OOPAO plant)
+            raise ConfigError(f"plant.backend must be 'native' or 'oopao', not {self.plant.backend!r}")
         if self.po4ao.guard_reference_episodes < 1:
             raise ConfigError(f"po4ao.guard_reference_episodes must be >= 1, not {self.po4ao.guard_reference_episodes}")
         if self.loop.delay_frames < 1:

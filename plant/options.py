@@ -31,6 +31,8 @@ class PlantOptions:
     """Write per-frame telemetry (HDF5) to this file."""
     progress: bool = True
     """Show a progress bar (standalone runs; --no-progress: none)."""
+    backend: str | None = None
+    """Shorthand for --set plant.backend=...: 'native' or 'oopao' (default: the config's)."""
 
     def check(self) -> None:
         """Raise ValueError for values the plant cannot run with."""
@@ -40,3 +42,5 @@ class PlantOptions:
             raise ValueError("--stats-from must be >= 0")
         if self.wait_actor < 0:
             raise ValueError("--wait-actor must be >= 0")
+        if self.backend not in (None, "native", "oopao"):
+            raise ValueError("--backend must be 'native' or 'oopao'")

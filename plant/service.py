@@ -26,7 +26,7 @@ from __future__ import annotations
 import logging
 import threading
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -453,8 +453,22 @@ DESCRIPTION = ("The simulated telescope + single-conjugate AO system (PAPYRUS by
                "and applies commands over Zenoh, or runs its own integrator (--standalone).")
 
 
-def _serve(inv: Invocation) -> dict[str, Any]:
+def build_system(cfg: config_mod.Config) -> Any:
+    """The plant's optical model for `plant.backend`: `AOSystem` ('native') or `OOPAOSystem` ('oopao');
+    both have the interface `SystemStepper` drives."""
+    if cfg.plant.backend == "oopao":
+        from .oopao import OOPAOSystem
+
+        return OOPAOSystem.from_config(cfg)
+    return AOSystem(cfg)
+
+
+def _serve(inv: Invocation, make_system: Callable[[config_mod.Config], Any] = build_system) -> dict[str, Any]:
+    """The plant's body: `make_system(cfg)` builds the model (default: `build_system`)."""
     cfg, opts = inv.cfg, inv.opts
+    if opts.backend is not None:
+        cfg.plant.backend = opts.backend
+        cfg.validate()
     if opts.rt_priority is not None and not try_realtime_priority(opts.rt_priority + 1):
         log.warning("--rt-priority %d: SCHED_FIFO not permitted here; normal scheduling", opts.rt_priority)
     if opts.out:
@@ -469,10 +483,10 @@ def _serve(inv: Invocation) -> dict[str, Any]:
     try:
         if opts.standalone:
             return run_standalone(cfg, opts.frames or 10_000, telemetry, progress=opts.progress, stop=inv.stop,
-                                  stats_from=opts.stats_from)
+                                  stats_from=opts.stats_from, system=make_system(cfg))
         from po4ao.common.transport.bus import Bus
 
-        system = AOSystem(cfg)
+        system = make_system(cfg)
         with Recorder("plant", inv.rerun) as recorder, Bus(inv.bus_cfg, role="plant") as bus:
             if opts.rt_priority is not None:
                 lower_this_thread(opts.rt_priority)  # Zenoh's threads, started at +1, now preempt the loop
@@ -495,4 +509,4 @@ COMMAND = ServiceCommand("plant", DESCRIPTION, PlantOptions, _serve, _describe)
 main, build_parser = COMMAND.main, COMMAND.build_parser
 
 
-__all__ = ["PlantService", "main", "build_parser", "run_standalone"]
+__all__ = ["PlantService", "build_system", "main", "build_parser", "run_standalone"]

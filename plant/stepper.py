@@ -281,11 +281,14 @@ def run_standalone(
     progress: bool = True,
     stop: threading.Event | None = None,
     stats_from: int | None = None,
+    system: Any = None,
 ) -> dict[str, Any]:
-    """Closed loop on the plant's internal integrator, no bus: `frames` frames from reset (or until `stop`)."""
+    """Closed loop on the plant's internal integrator, no bus: `frames` frames from reset (or until `stop`),
+    on `system` (default: `AOSystem(cfg)`)."""
     from tqdm import tqdm
 
-    stepper = SystemStepper(AOSystem(cfg), frames=frames, telemetry=telemetry, stats_from=stats_from)
+    stepper = SystemStepper(system if system is not None else AOSystem(cfg), frames=frames, telemetry=telemetry,
+                            stats_from=stats_from)
     stepper.reset()
     with tqdm(total=frames, desc=f"{cfg.name} closed loop", unit="frame", disable=not progress, mininterval=0.5) as bar:
         for i in range(frames):
