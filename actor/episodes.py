@@ -5,6 +5,12 @@
   stroke of 2 command units) in the first episode to 0 after the last;
 - policy: a_t = pi_theta(s_t) once weights exist (the integrator until then), new weights taken only
   at episode boundaries, only if newer and of the same architecture;
+- dither (an option under trial, off by default): in a `dither_fraction` share of the policy
+  episodes, a_t = pi_theta(s_t) + F N(0, sigma_d^2 I) at the frames the policy answers (sigma_d =
+  dither_sigma x full stroke, projected like the warm-up noise), so that the dynamics model keeps
+  seeing the loop's response to actions the policy would not take; the replay records the DM's
+  action, dither included, as always. Which episodes, and each one's noise, follow from
+  (seed, episode number) alone: reproducible, and the same after a restart;
 - the history follows the DM (`po4ao.actor.rows`): every Obs received enters it (`step` for the
   answered one, `observe` for one received but skipped), with the DM's actions, and v_t =
   clip(leak c_(t-1) + a_t) starts from the DM's command c_(t-1) (Obs.applied_command), never from
@@ -53,6 +59,8 @@ log = logging.getLogger("po4ao.actor")
 
 FULL_STROKE = 2.0
 """Commands span [-1, 1]."""
+DITHER_STREAM = 2
+"""Tags the dither's seed sequences (seed, DITHER_STREAM, episode): apart from the warm-up noise's stream."""
 
 StateHook = Callable[[int, np.ndarray, np.ndarray, np.ndarray], None]
 """(frame, obs history (k, n_act), action history (k, n_act), the policy's action (n_act,)): what
@@ -118,6 +126,10 @@ class EpisodeRunner:
         """The policy version that answered it (0: the integrator) [-]."""
         self.state_hook: StateHook | None = None
         """Called with what the policy was fed, at each frame it answers (None: not at all)."""
+        self.dither_frames = 0
+        """Policy answers that carried the exploration dither [frames]."""
+        self._dither = 0.0
+        self._dither_rng: np.random.Generator | None = None
         self._guarded = False
         self._over = 0
         self._use_policy = False
@@ -144,13 +156,22 @@ class EpisodeRunner:
         """The runner's counters for the status: rows by flag, refill, corrections, resume, rows not shipped."""
         return {**self.dm.counts(), "history_refill_frames": self.history_refill_frames,
                 "action_corrections": self.action_corrections, "resumed_version": self.resumed_version,
-                "unshipped_rows": self.unshipped_rows}
+                "unshipped_rows": self.unshipped_rows, "dither_frames": self.dither_frames}
 
     def noise_sigma(self, episode: int) -> float:
         """Exploration-noise rms per actuator in warm-up episode `episode`, before the projection on
         the controlled modes (which keeps sqrt(n_controlled / n_act) of it) [command units]."""
         n = self.hp.warmup_episodes
         return self.hp.warmup_noise * FULL_STROKE * max(0.0, 1.0 - episode / n) if episode < n else 0.0
+
+    def dither_sigma(self, episode: int) -> float:
+        """Dither rms per actuator in episode `episode`, before the projection on the controlled modes
+        [command units]: dither_sigma x full stroke in a dither_fraction share of the policy episodes,
+        evenly spread (episode e is one when floor((e + 1) f) > floor(e f)), else 0."""
+        f, sigma = self.hp.dither_fraction, self.hp.dither_sigma
+        if f <= 0 or sigma <= 0 or episode < self.warmup_end:
+            return 0.0
+        return sigma * FULL_STROKE if int(np.floor((episode + 1) * f)) > int(np.floor(episode * f)) else 0.0
 
     def _suspended(self) -> bool:
         p = self.po4ao
@@ -178,6 +199,8 @@ class EpisodeRunner:
         self._over = 0
         self._sigma = self.noise_sigma(self.episode) if self.phase == "warmup" else 0.0
         self._use_policy = self.phase == "policy" and self.po4ao.policy is not None and not self._suspended()
+        self._dither = self.dither_sigma(self.episode) if self._use_policy else 0.0
+        self._dither_rng = np.random.default_rng([self.hp.seed, DITHER_STREAM, self.episode]) if self._dither else None
 
     # -- the hot path --------------------------------------------------------------------------------
     def _arrive(self, obs: Obs, push: bool = True) -> None:
@@ -217,6 +240,9 @@ class EpisodeRunner:
         fused = self.po4ao.fused and self.state_hook is None  # the hook reads the history before a_t goes in
         self._arrive(obs, push=not fused)
         o = self._obs[self._n - 1]
+        if fused and self._dither:  # (this Obs may have opened a dithered episode) a_t + dither before v_t: not in the kernel
+            self.po4ao.push_obs(o)
+            fused = False
         answer = FLAG_INTEGRATOR
         policy_answers = self._use_policy and not self._guarded and self.dm.run > self.k
         if fused:
@@ -238,6 +264,10 @@ class EpisodeRunner:
                     self._feed_hook(obs.frame, a)
                 if self.reference_power is not None:
                     self._guard(o)
+                if self._dither:
+                    d = self._dither * self._dither_rng.standard_normal(self.n_act)
+                    a = a + self.modal_q @ (self.modal_q.T @ d)  # projected on the controlled modes
+                    self.dither_frames += 1
         elif self._use_policy and not self._guarded:
             self.history_refill_frames += 1
             a = self.integrator.step(o)

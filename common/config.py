@@ -286,6 +286,21 @@ class PO4AOConfig:
     """The guard's reference power is the median observation power of this many recent episodes (warm-up or policy, not guarded) [episodes]."""
     seed: int = 0
     """Seed of network initialisation, sampling and exploration noise [-]."""
+    # options under trial (docs/algorithm.md): each off by default, kept only where the bench shows it helps
+    bootstrap: bool = False
+    """Train each dynamics member on its own bootstrap resample of every step's batch (PETS) [-]."""
+    rollout_member: str = "mean"
+    """Next state of the policy's model rollout: 'mean' of the ensemble, a 'random' member per sample and step, or 'mean-penalty' [-]."""
+    disagreement_penalty: float = 0.0
+    """With rollout_member 'mean-penalty': weight of the members' prediction variance in the policy loss (normalised units) [-]."""
+    policy_ema: float = 0.0
+    """Decay beta of the published exponential moving average of the policy weights, updated every policy step (0: publish the raw weights) [-]."""
+    policy_lr_after_pretrain: float = 0.0
+    """Adam learning rate of the policy once pre-training is over (0: learning_rate) [-]."""
+    dither_fraction: float = 0.0
+    """Share of policy episodes whose policy commands get an exploration dither, evenly spread over the episode numbers [-]."""
+    dither_sigma: float = 0.0
+    """Dither rms per actuator before the projection on the controlled modes, as a fraction of the full stroke (as warmup_noise) [-]."""
 
 
 @dataclass
@@ -346,6 +361,13 @@ class Config:
             raise ConfigError(f"po4ao.episode_frames ({p.episode_frames}) must hold a training window of history + 2 = {p.history + 2} frames")
         if p.warmup_episodes < 1 or p.history < 1 or p.horizon < 1 or p.ensemble < 1 or p.filters < 1:
             raise ConfigError("po4ao: warmup_episodes, history, horizon, ensemble and filters must be >= 1")
+        # PO4AO's options under trial (bootstrap .. dither_sigma)
+        if p.rollout_member not in ("mean", "random", "mean-penalty"):
+            raise ConfigError(f"po4ao.rollout_member must be 'mean', 'random' or 'mean-penalty', not {p.rollout_member!r}")
+        if p.disagreement_penalty < 0.0 or not 0.0 <= p.policy_ema < 1.0 or p.policy_lr_after_pretrain < 0.0:
+            raise ConfigError("po4ao: need disagreement_penalty >= 0, policy_ema in [0, 1) and policy_lr_after_pretrain >= 0")
+        if not 0.0 <= p.dither_fraction <= 1.0 or p.dither_sigma < 0.0:
+            raise ConfigError("po4ao: need dither_fraction in [0, 1] and dither_sigma >= 0")
         q = self.predictive  # the predictive controller's fields
         if q.history < 1 or q.fit_episodes < 1 or q.refit_episodes < 0:
             raise ConfigError("predictive: history and fit_episodes must be >= 1, refit_episodes >= 0")

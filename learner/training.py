@@ -11,6 +11,16 @@ a_(t-k..t-1); the dynamics also needs the candidate a_t and the target o_(t+1).
 - Adam, gradient-norm clipping; after warm-up, `pretrain_cycles` cycles run before the first policy
   version (each call of `train_cycle` is one cycle, so a service can stop between them).
 
+Options under trial (`PO4AOConfig.bootstrap` .. `policy_lr_after_pretrain`; all off by default, and
+off the algorithm above is bit for bit what it was; their draws come from `option_rng`, not `rng`):
+
+- bootstrap: member e's dynamics loss is over its own resample (with replacement) of the step's
+  batch, an (E, B) index into the one batched forward's predictions (an online bootstrap, PETS);
+- rollout_member: "random" takes each sample's next state from a member drawn per sample and step
+  (PETS TS-1); "mean-penalty" adds disagreement_penalty x the members' variance to the loss;
+- policy_ema: the published weights are an exponential moving average of the raw ones (Polyak),
+  updated every policy step; policy_lr_after_pretrain: the policy's lr after pre-training.
+
 Speed (the algorithm is unchanged by any of it): the ensemble runs batched (`Dynamics`); states are
 channels-last (the layout oneDNN's convolutions run fastest in on the CPU), built by one gather
 into preallocated buffers, and the rollout shifts them in that layout; with precision "bf16" the
@@ -20,6 +30,7 @@ forward passes run under bf16 autocast (master weights, optimiser and losses fp3
 from __future__ import annotations
 
 import contextlib
+import copy
 import time
 from typing import Any
 
@@ -61,6 +72,12 @@ class Trainer:
         self.policy_opt = torch.optim.Adam(self.policy.parameters(), lr=hp.learning_rate)
         self.dynamics_opt = torch.optim.Adam(self.dynamics.parameters(), lr=hp.learning_rate)
         self.replay = Replay(hp.replay_episodes, hp.history + 2)
+        self.option_rng = np.random.default_rng([seed, 1])
+        """The options' draws (bootstrap indices, rollout members): `rng`'s stream stays the one without them."""
+        self.policy_ema: Policy | None = copy.deepcopy(self.policy).requires_grad_(False) if hp.policy_ema > 0 else None
+        """The published policy when policy_ema > 0: beta ema + (1 - beta) theta after every policy step."""
+        self.last_rollout_members: list[torch.Tensor] = []
+        """rollout_member "random": the member index (B,) each step of the last rollout took its next state from."""
         self.version = 0
         self.trained_on_episode = -1
         """The newest actor episode in the replay at the start of the cycle that made `version` (-1: none)."""
@@ -96,6 +113,8 @@ class Trainer:
         obs, act = self.replay.warmup_rows()  # the rows of valid windows only: what training sees
         self.policy.obs_scale.fill_(float(obs.std()) or 1.0)
         self.policy.act_scale.fill_(float(act.std()) or 1.0)
+        if self.policy_ema is not None:
+            self.published_policy()  # the average's buffers are the raw policy's
 
     def _batch(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(state s_t, action a_t, target o_(t+1)), normalised, from windows of k + 2 frames.
@@ -123,11 +142,26 @@ class Trainer:
         return state, a[:, k] * inv_a, o[:, k + 1] * inv_o
 
     # -- the two losses ------------------------------------------------------------------------------
-    def _dynamics_step(self) -> float:
-        state, action, target = self._batch()
+    def bootstrap_index(self, batch: int) -> torch.Tensor:
+        """(E, batch) window indices drawn with replacement: member e's bootstrap resample of a batch."""
+        draw = self.option_rng.integers(batch, size=(self.dynamics.ensemble, batch))
+        return torch.from_numpy(draw).to(self.device)
+
+    def dynamics_loss(self, state: torch.Tensor, action: torch.Tensor, target: torch.Tensor,
+                      index: torch.Tensor | None = None) -> torch.Tensor:
+        """mean (p_omega(s_t, a_t) - o_(t+1))^2 over members, windows and actuators; with index (E, B),
+        member e's part is over the windows index[e] only (repeats count), from one batched forward."""
         with self._autocast():
             pred = self.dynamics(state, action)
-        loss = ((pred.float() - target) ** 2).mean()
+        if index is None:
+            return ((pred.float() - target) ** 2).mean()
+        err = ((pred.float() - target) ** 2).mean(2)  # (E, B): every member on every window
+        return err.gather(1, index).mean()
+
+    def _dynamics_step(self) -> float:
+        state, action, target = self._batch()
+        index = self.bootstrap_index(target.shape[0]) if self.hp.bootstrap else None
+        loss = self.dynamics_loss(state, action, target, index)
         self.dynamics_opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.dynamics.parameters(), self.hp.grad_clip)
@@ -135,7 +169,8 @@ class Trainer:
         return float(loss.detach())
 
     def rollout_loss(self, state: torch.Tensor) -> torch.Tensor:
-        """sum over the horizon of mean(o~^2) + lambda mean(a^2), next state = ensemble mean.
+        """sum over the horizon of mean(o~^2) + lambda mean(a^2), next state = ensemble mean (or as
+        `rollout_member` says: `_next_obs`).
 
         The state is shifted as (B, n*n, 2k) cell rows (a channels-last state's own memory): the
         new o and a enter at channels 0 and k, the oldest of each drops out."""
@@ -143,16 +178,35 @@ class Trainer:
         B = state.shape[0]
         rows = state.permute(0, 2, 3, 1).reshape(B, n * n, 2 * k)  # a view when channels-last
         loss = state.new_zeros((), dtype=torch.float32)
+        self.last_rollout_members = []
         with self._autocast():  # one context for the whole rollout: the weights are cast once, not per step
             for h in range(H):
                 s = rows.view(B, n, n, 2 * k).permute(0, 3, 1, 2)
                 a = self.policy(s).float()
-                o_next = self.dynamics(s, a).float().mean(0)
+                o_next, penalty = self._next_obs(self.dynamics(s, a).float())
                 loss = loss + (o_next**2).mean() + lam * (a**2).mean()
+                if penalty is not None:
+                    loss = loss + penalty
                 if h + 1 < H:  # the last step's next state is never used
                     rows = torch.cat([to_grid(o_next, self._index, n).view(B, n * n, 1), rows[:, :, : k - 1],
                                       to_grid(a, self._index, n).view(B, n * n, 1), rows[:, :, k : 2 * k - 1]], dim=2)
         return loss
+
+    def _next_obs(self, pred: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The rollout's o~_(t+h+1) (B, n_act) from the members' predictions (E, B, n_act), and the
+        loss term it adds (None: none). "random": sample b takes member m_b, drawn per sample and per
+        step (PETS TS-1: the batched forward computes every member anyway, and no member can be
+        exploited on a whole batch); "mean-penalty": the mean, plus the disagreement penalty x the
+        members' variance (mean over samples and actuators)."""
+        mode = self.hp.rollout_member
+        if mode == "random":
+            members = torch.from_numpy(self.option_rng.integers(pred.shape[0], size=pred.shape[1])).to(pred.device)
+            self.last_rollout_members.append(members)
+            return pred[members, torch.arange(pred.shape[1], device=pred.device)], None
+        o_next = pred.mean(0)
+        if mode == "mean-penalty":
+            return o_next, self.hp.disagreement_penalty * pred.var(0, unbiased=False).mean()
+        return o_next, None
 
     def _policy_step(self) -> float:
         state, _, _ = self._batch()
@@ -163,15 +217,40 @@ class Trainer:
             loss.backward()
             torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.hp.grad_clip)
             self.policy_opt.step()
+            if self.policy_ema is not None:
+                self.update_ema()
         finally:
             self.dynamics.requires_grad_(True)
         return float(loss.detach())
+
+    def update_ema(self) -> None:
+        """One step of the policy-weight average: ema <- beta ema + (1 - beta) theta (parameters only;
+        the buffers, the warm-up scales and the modal filter, are the raw policy's: `published_policy`)."""
+        beta = self.hp.policy_ema
+        with torch.no_grad():
+            for pe, p in zip(self.policy_ema.parameters(), self.policy.parameters()):
+                pe.lerp_(p, 1.0 - beta)
+
+    def published_policy(self) -> Policy:
+        """The policy PolicyWeights carry: the average when policy_ema > 0, else the raw weights."""
+        if self.policy_ema is None:
+            return self.policy
+        with torch.no_grad():
+            for be, b in zip(self.policy_ema.buffers(), self.policy.buffers()):
+                be.copy_(b)
+        return self.policy_ema
 
     # -- a cycle -------------------------------------------------------------------------------------
     @property
     def pretraining(self) -> bool:
         """True until `pretrain_cycles` cycles have run after warm-up (no policy version before)."""
         return self.cycles < self.hp.pretrain_cycles
+
+    @property
+    def policy_lr(self) -> float:
+        """The policy's learning rate in the next cycle: policy_lr_after_pretrain (if > 0) once pre-training is over."""
+        after = self.hp.policy_lr_after_pretrain
+        return after if after > 0 and not self.pretraining else self.hp.learning_rate
 
     def train_cycle(self) -> dict[str, float]:
         """One training cycle; the policy version increases once pre-training is over."""
@@ -184,6 +263,9 @@ class Trainer:
             self._set_scales()
             self.scales_set = True
         d_losses = [self._dynamics_step() for _ in range(self.hp.dynamics_steps)]
+        if self.hp.policy_lr_after_pretrain > 0:
+            for group in self.policy_opt.param_groups:
+                group["lr"] = self.policy_lr
         p_losses = [self._policy_step() for _ in range(self.hp.policy_steps)]
         self.cycles += 1
         if not self.pretraining:
@@ -199,12 +281,14 @@ class Trainer:
 
     def policy_message(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         """(arch, tensors) for a PolicyWeights message."""
-        return dict(self.arch), {k: np.ascontiguousarray(v) for k, v in policy_tensors(self.policy).items()}
+        return dict(self.arch), {k: np.ascontiguousarray(v) for k, v in policy_tensors(self.published_policy()).items()}
 
     # -- checkpoints (the learner's own files; never from the network) --------------------------------
     def state_dict(self) -> dict[str, Any]:
         return {
             "policy": self.policy.state_dict(),
+            "policy_ema": self.published_policy().state_dict() if self.policy_ema is not None else None,
+            "option_rng": self.option_rng.bit_generator.state,
             "dynamics": self.dynamics.state_dict(),
             "policy_opt": self.policy_opt.state_dict(),
             "dynamics_opt": self.dynamics_opt.state_dict(),
@@ -219,6 +303,10 @@ class Trainer:
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
         self.policy.load_state_dict(d["policy"])
+        if self.policy_ema is not None:  # a checkpoint without the average (written with it off) restarts it
+            self.policy_ema.load_state_dict(d.get("policy_ema") or d["policy"])
+        if "option_rng" in d:
+            self.option_rng.bit_generator.state = d["option_rng"]
         self.dynamics.load_state_dict(d["dynamics"])
         self.policy_opt.load_state_dict(d["policy_opt"])
         self.dynamics_opt.load_state_dict(d["dynamics_opt"])
