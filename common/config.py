@@ -189,7 +189,7 @@ class PredictiveConfig:
     """Fit again every this many episodes, from the newest telemetry (0: fit once) [episodes]."""
     history: int = 4
     """Past pseudo-open-loop frames n the predictor regresses on [frames]."""
-    regressor: str = "eof"
+    regressor: str = "modal"
     """'eof': one spatio-temporal filter over all controlled modes; 'modal': one n-tap filter per mode."""
     window_frames: int = 4000
     """Newest frames of telemetry each fit uses (only runs of consecutive frames the DM took as answered) [frames]."""

@@ -205,13 +205,14 @@ def test_ar2_fit_from_closed_loop_telemetry_is_the_open_loop_predictor():
 def test_sines_predictive_residual_is_10x_below_the_best_integrators_3x_with_the_stability_margin():
     """Two sines per mode (20-150 Hz at 1 kHz), delay 2, a little noise: a 4-frame predictor
     predicts them closely; the integrator at its best gain lags by 2 frames. The margin for
-    sensor responses down to 0.6 (the default) costs some of the gain."""
+    sensor responses down to 0.6 (the default) costs some of the gain. The EOF filter: two sines and
+    an offset per mode need more than 4 taps of the mode's own past."""
     w = _sines(4000)
     best, _ = _best_integrator(w, 4000, noise=1e-3)
-    bare, runner = _predictive(w, 4000, "predictive.min_response=0", noise=1e-3)
+    bare, runner = _predictive(w, 4000, "predictive.min_response=0", "predictive.regressor=eof", noise=1e-3)
     assert runner.phase == "predictive" and runner.fits >= 2
     assert bare < best / 10, (bare, best)
-    robust, runner = _predictive(w, 4000, noise=1e-3)
+    robust, runner = _predictive(w, 4000, "predictive.regressor=eof", noise=1e-3)
     assert runner.predictor.raised > 0 and robust < best / 3, (robust, best)
 
 
