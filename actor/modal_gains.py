@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Any
 
 import numpy as np
 
@@ -24,12 +23,13 @@ from po4ao.common import config as config_mod
 from po4ao.common.control import modal_gains as mg
 from po4ao.common.control.integrator import leaky_command
 from po4ao.common.service.affinity import background_thread
-from po4ao.common.transport.messages import FLAG_INTEGRATOR, FLAG_MISSING, Obs
+from po4ao.common.transport.messages import FLAG_INTEGRATOR, Obs
 
 from .rows import DMFollower
+from .runner import NoLearning
 
 
-class ModalGainsRunner:
+class ModalGainsRunner(NoLearning):
     """The optimised-modal-gain integrator behind the `Runner` protocol (`po4ao.actor.runner`).
 
     Per frame: one (m x n_act) and one (n_act x m) product (~20 us at 241 x 209 in float64, against
@@ -207,18 +207,6 @@ class ModalGainsRunner:
     def prepare_next(self) -> bool:
         return False  # the law needs o_t: nothing to do ahead
 
-    def take_finished(self) -> None:
-        return None
-
-    def finish(self) -> None:
-        if self.dm.frame >= 0:
-            self.dm.rows[FLAG_MISSING] += 1  # the last row: no Obs will say what the DM did
-
-    def build_policy(self, arch: dict[str, Any], tensors: dict[str, np.ndarray]) -> None:
-        return None
-
-    def offer_policy(self, policy: Any, version: int, trained_on_episode: int = -1) -> bool:
-        return False
 
 
 __all__ = ["ModalGainsRunner"]

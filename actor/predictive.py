@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import logging
 import threading
-from typing import Any
 
 import numpy as np
 
@@ -26,16 +25,17 @@ from po4ao.common import config as config_mod
 from po4ao.common.control.integrator import integrator_step, leaky_command
 from po4ao.common.control.predictor import LagVector, LinearPredictor, PseudoOpenLoop, fit_predictor
 from po4ao.common.service.affinity import background_thread
-from po4ao.common.transport.messages import FLAG_INTEGRATOR, FLAG_MISSING, FLAG_POLICY, Obs
+from po4ao.common.transport.messages import FLAG_INTEGRATOR, FLAG_POLICY, Obs
 
 from .rows import DMFollower
+from .runner import NoLearning
 
 log = logging.getLogger("po4ao.actor")
 
 NAME = "predictive"
 
 
-class PredictiveRunner:
+class PredictiveRunner(NoLearning):
     """The predictive controller behind the `po4ao.actor.runner.Runner` protocol (see the module)."""
 
     guard_reason = ""
@@ -201,18 +201,6 @@ class PredictiveRunner:
         self.fit_frames = pred.samples
         self._ready = (pred, self.fits)
 
-    def take_finished(self) -> None:
-        return None  # no replay: nothing learns from this controller's episodes
-
-    def finish(self) -> None:
-        if self.dm.frame >= 0:
-            self.dm.rows[FLAG_MISSING] += 1  # the last row: no Obs will say what the DM did
-
-    def build_policy(self, arch: dict[str, Any], tensors: dict[str, np.ndarray]) -> None:
-        return None
-
-    def offer_policy(self, policy: Any, version: int, trained_on_episode: int = -1) -> bool:
-        return False
 
 
 __all__ = ["PredictiveRunner"]

@@ -85,7 +85,26 @@ class Runner(Protocol):
         """Keep a built policy for the next episode boundary if it is newer; False (refused) otherwise."""
 
 
-class IntegratorRunner:
+class NoLearning:
+    """The members every runner that learns nothing shares (the integrator and the linear
+    baselines): no replay, no policy; the last row is missing at stop (no Obs will say what the DM
+    did). Needs `self.dm` (a DMFollower)."""
+
+    def take_finished(self) -> None:
+        return None
+
+    def finish(self) -> None:
+        if self.dm.frame >= 0:
+            self.dm.rows[FLAG_MISSING] += 1  # the last row: no Obs will say what the DM did
+
+    def build_policy(self, arch: dict[str, Any], tensors: dict[str, np.ndarray]) -> None:
+        return None
+
+    def offer_policy(self, policy: Any, version: int, trained_on_episode: int = -1) -> bool:
+        return False
+
+
+class IntegratorRunner(NoLearning):
     """The plain leaky integrator, forever, with the actor's `control.gain` / `control.leak`, from
     the DM's command: v_t = clip(leak * Obs.applied_command - gain * o_t). No learning:
     `take_finished` never returns an episode (no replay is shipped) and `offer_policy` refuses every
@@ -128,18 +147,6 @@ class IntegratorRunner:
     def prepare_next(self) -> bool:
         return False  # the integrator needs o_t: nothing to do ahead
 
-    def take_finished(self) -> None:
-        return None
-
-    def finish(self) -> None:
-        if self.dm.frame >= 0:
-            self.dm.rows[FLAG_MISSING] += 1  # the last row: no Obs will say what the DM did
-
-    def build_policy(self, arch: dict[str, Any], tensors: dict[str, np.ndarray]) -> None:
-        return None
-
-    def offer_policy(self, policy: Any, version: int, trained_on_episode: int = -1) -> bool:
-        return False
 
 
 def make_runner(controller: str, cfg: config_mod.Config, mask: np.ndarray, modal_basis: np.ndarray,
