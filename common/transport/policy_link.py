@@ -133,8 +133,7 @@ class PolicyPublisher:
 @dataclass
 class ClientCounters(Counters):
     """What the receiving end counts. Every weights message received ends in exactly one of
-    weights_dropped (never decoded), rejected_weights, weights_offered (taken), weights_refused,
-    weights_superseded."""
+    rejected_weights, weights_offered (taken), weights_refused, weights_superseded."""
 
     weights_received: int = 0
     """Decoded and verified (live or from the query) [messages]."""
@@ -148,8 +147,6 @@ class ClientCounters(Counters):
     """Not newer than the newest built or taken, of another architecture, or refused by the runner [messages]."""
     weights_superseded: int = 0
     """Never built or never offered: a newer one came first, or more than PENDING_WEIGHTS waited [messages]."""
-    weights_dropped: int = 0
-    """Payloads dropped before decoding: more than PENDING_WEIGHTS waited for the builder thread [messages]."""
     rejected_weights: Rejections = rejections("PolicyWeights", log, first=20, every=100)
 
 
@@ -294,12 +291,14 @@ class PolicyClient:
                 self.counters.weights_superseded += 1
 
     def _queue(self, payload: bytes) -> None:
-        """The subscription's callback: queue the payload for the builder thread (microseconds)."""
+        """The subscription's callback: queue the payload for the builder thread (microseconds); with
+        PENDING_WEIGHTS already waiting, the oldest is decoded here instead (its verdict counted)."""
         with self._cond:
-            if len(self._raw) == self._raw.maxlen:
-                self.counters.weights_dropped += 1  # the oldest waiting payload: newer ones came since
+            oldest = self._raw.popleft() if len(self._raw) == self._raw.maxlen else None
             self._raw.append(payload)
             self._cond.notify_all()
+        if oldest is not None:  # a flood: decoded here, so that each one is still judged and counted
+            self._take(oldest, "learner/policy")
 
     def _take(self, payload: bytes, source: str) -> bool:
         try:

@@ -168,7 +168,7 @@ def test_a_real_time_actor_decodes_and_builds_weights_below_its_loop_thread():
     assert seen["policy"] == (os.SCHED_OTHER, "policy-builder")
 
 
-def test_payloads_beyond_the_builders_queue_are_dropped_oldest_first_and_counted_once():
+def test_payloads_beyond_the_builders_queue_are_decoded_on_arrival_and_counted_once():
     net, k = FakeNetwork(), Keys(LOOP)
     runner = _Runner()
     with FakeBus(net, role="learner", cfg=BusConfig(loop=LOOP)) as lr, FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP)) as actor:
@@ -178,10 +178,12 @@ def test_payloads_beyond_the_builders_queue_are_dropped_oldest_first_and_counted
         for version in range(1, n + 1):  # queued before the builder runs: as if it were held up that long
             client._queue(m.encode(m.PolicyWeights(loop=LOOP, policy_version=version, arch=ARCH,
                                                    tensors=_tensors(version), trained_on_episode=10 * version)))
+        client._queue(b"\x93\x01")  # garbage in a flood: still rejected with its reason
+        assert client.counters.weights_received == 4  # the 4 oldest, decoded on arrival
         client.start(query_timeout_s=0.1)
         assert client.settle()
         c = client.counters
-        assert c.weights_dropped == 3 and c.weights_received == n - 3
+        assert c.weights_received == n and c.rejected_weights.total == 1
         assert runner.built == [n]  # only the newest is built
-        assert c.weights_dropped + c.weights_received == n and c.weights_superseded == n - 4
+        assert c.weights_superseded == n - 1  # every other one: one verdict each, none taken yet
         client.close()
