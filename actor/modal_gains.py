@@ -36,7 +36,7 @@ class ModalGainsRunner(NoLearning):
     ~8 us for the plain integrator). The tuning runs off the loop thread: at 209 modes and 2000
     frames it costs 20-50 ms of CPU (measured on a shared 2-core machine; the Welch PSDs most of it,
     the grid search over 50 gains ~1 ms), 10-25 frames at 500 Hz, so the episode boundary that closes
-    the data starts it on a background thread (normal scheduling, below the loop's SCHED_FIFO), and
+    the data starts it on a background thread (the lowest SCHED_FIFO priority, below the loop's), and
     the first episode boundary after it is done puts its gains in the loop. `background=False` runs
     it in the boundary's step instead (deterministic, for tests)."""
 

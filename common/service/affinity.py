@@ -158,19 +158,27 @@ def lower_this_thread(priority: int) -> None:
         log.info("could not lower the loop thread to SCHED_FIFO %d: %s", priority, exc)
 
 
+BACKGROUND_PRIORITY = 1
+"""SCHED_FIFO priority of a real-time service's background threads: the lowest real-time one."""
+
+
 def background_thread() -> bool:
-    """Move the calling thread (only) off SCHED_FIFO to normal scheduling; True if it was on it.
+    """Move the calling thread (only), when it runs at SCHED_FIFO, to the lowest FIFO priority
+    (BACKGROUND_PRIORITY); True if it was on SCHED_FIFO.
 
     Every thread a real-time service starts inherits its SCHED_FIFO priority. A service's background
     work (building policy weights, encoding replay, status) must never hold off its loop thread on
     a shared core: at an equal or higher FIFO priority it runs until it blocks, and the loop thread,
-    woken by the next frame, waits behind it. Called first thing by such threads."""
+    woken by the next frame, waits behind it. At the lowest FIFO priority the loop (and Zenoh's
+    threads) preempt it at once, while normal processes on that core (a plant, a learner, a test
+    runner) still cannot starve it: the replay and the weights keep flowing. Called first thing by
+    such threads."""
     if not hasattr(os, "sched_getscheduler") or os.sched_getscheduler(0) != os.SCHED_FIFO:
         return False
     try:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(BACKGROUND_PRIORITY))
     except OSError as exc:  # pragma: no cover - lowering is always permitted
-        log.info("could not move a background thread to normal scheduling: %s", exc)
+        log.info("could not lower a background thread to SCHED_FIFO %d: %s", BACKGROUND_PRIORITY, exc)
         return False
     return True
 

@@ -158,7 +158,7 @@ Offer = Callable[[Any, int, int], bool]
 
 class PolicyClient:
     """The actor's end. Weights are decoded, verified and built (`build`: the runner's torch
-    modules and packed buffers) on the client's own builder thread, at normal scheduling, off the
+    modules and packed buffers) on the client's own builder thread, at the lowest real-time priority, off the
     per-frame path (the bus's callback thread only queues the payload: on a real-time actor it
     runs above the loop thread, and milliseconds of Python there would hold off the next frame); only the newest waiting version is built (older ones are
     superseded; a newer one of another architecture does not hide a good one: the next newest is

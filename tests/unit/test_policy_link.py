@@ -124,8 +124,8 @@ def test_the_publisher_answers_latest_and_numbers_after_the_newest_version_on_th
 
 def test_a_real_time_actor_decodes_and_builds_weights_below_its_loop_thread():
     """Started from a SCHED_FIFO thread (the actor's loop), the client's callback only queues the
-    payload; decoding and building run on the builder thread at normal scheduling, where the loop
-    thread preempts them."""
+    payload; decoding and building run on the builder thread at the lowest FIFO priority, where the
+    loop thread (priority 10 in the actor; 2 here) preempts them."""
     import os
     import threading
 
@@ -135,12 +135,12 @@ def test_a_real_time_actor_decodes_and_builds_weights_below_its_loop_thread():
     seen: dict[str, object] = {}
 
     def build(arch, tensors):
-        seen["policy"] = os.sched_getscheduler(0), threading.current_thread().name
+        seen["policy"] = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, threading.current_thread().name
         return ("built", int(tensors["w"][0]))
 
     def run_as_realtime_loop() -> None:
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(2))
         except (AttributeError, OSError) as exc:
             seen["skip"] = str(exc)
             return
@@ -149,10 +149,10 @@ def test_a_real_time_actor_decodes_and_builds_weights_below_its_loop_thread():
             PolicyPublisher(lr, k).start()
             client = PolicyClient(actor, k, build=build)
             real_take = client._take
-            client._take = lambda payload, source: (seen.setdefault("decode", (os.sched_getscheduler(0), source)),
+            client._take = lambda payload, source: (seen.setdefault("decode", (os.sched_getparam(0).sched_priority, source)),
                                                     real_take(payload, source))[1]
             client.start(query_timeout_s=0.2)
-            seen["loop"] = os.sched_getscheduler(0)
+            seen["loop"] = os.sched_getparam(0).sched_priority
             lr.publisher(k.policy, kind="reliable").put(m.encode(m.PolicyWeights(
                 loop=LOOP, policy_version=1, arch=ARCH, tensors=_tensors(1), trained_on_episode=10)))
             _until(lambda: client.counters.weights_built == 1)
@@ -163,9 +163,9 @@ def test_a_real_time_actor_decodes_and_builds_weights_below_its_loop_thread():
     t.join(30)
     if "skip" in seen:
         pytest.skip(f"SCHED_FIFO not permitted here: {seen['skip']}")
-    assert seen["loop"] == os.SCHED_FIFO
-    assert seen["decode"] == (os.SCHED_OTHER, "learner/policy")
-    assert seen["policy"] == (os.SCHED_OTHER, "policy-builder")
+    assert seen["loop"] == 2
+    assert seen["decode"] == (1, "learner/policy")
+    assert seen["policy"] == (os.SCHED_FIFO, 1, "policy-builder")
 
 
 def test_payloads_beyond_the_builders_queue_are_decoded_on_arrival_and_counted_once():
