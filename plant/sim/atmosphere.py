@@ -33,6 +33,11 @@ from aotools.turbulence import infinitephasescreen, phasescreen
 R0_WAVELENGTH_M = 500e-9
 """Wavelength at which r0 is quoted [m]."""
 
+
+def r0_at(r0_m: float, wavelength_m: float) -> float:
+    """Fried parameter at `wavelength_m` of one quoted at R0_WAVELENGTH_M: r0 grows as lambda^(6/5) [m]."""
+    return r0_m * (wavelength_m / R0_WAVELENGTH_M) ** (6.0 / 5.0)
+
 MARGIN = 48
 """Lines of room on each side of a layer's window before it is moved back to the middle."""
 

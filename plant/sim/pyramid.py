@@ -111,32 +111,64 @@ FIELD_SAMPLES_PER_PITCH = 2
 """The diffractive model samples the pupil field at least this many times per DM actuator pitch [-]."""
 FOCAL_MARGIN_LAMBDA_OVER_D = 5.0
 """Focal-plane field of view the diffractive model keeps beyond the modulation radius [lambda/D]."""
+MAX_HALO_OUTSIDE = 0.2
+"""Largest share of the light that the uncorrected seeing halo may throw beyond the focal plane's
+edge, averaged over the modulation [-]. Measured on OOPAO's PAPYRUS-like 16x16 configuration: a
+focal plane losing 21 % gave the same residual as one 4x wider (within 1 %); losing 28 % (r0 = 0.05 m)
+diverged to 1.5-3x the wider one's residual."""
+KOLMOGOROV_HALO = 0.023 * 2.0 * math.pi * 3.0 / 5.0
+"""Share of the light beyond spatial frequency f of a Kolmogorov phase screen, in units of
+(r0 f)^(-5/3): the integral of 0.023 r0^(-5/3) f^(-11/3) over the plane outside radius f [-]."""
 
 
-def field_oversampling(n_sub: int, n_pupil_px: int, pupil_pitches: float, modulation_lambda_over_d: float) -> int:
+def halo_outside(n_field: int, modulation_lambda_over_d: float, d_over_r0: float) -> float:
+    """Share of the light the seeing halo throws past the edge of a focal plane n_field / 2 lambda/D
+    wide in each direction, the PSF displaced by the modulation radius: the Kolmogorov wing beyond
+    (n_field / 2 - R) lambda/D, KOLMOGOROV_HALO (D/r0 / (n_field/2 - R))^(5/3) [-]. An AO loop
+    corrects only inside its control radius (pitches / 2 lambda/D, inside the focal plane): the wing
+    beyond is the open-loop one, and the light there wraps onto the opposite facets (periodic FFT)."""
+    reach = n_field / 2.0 - modulation_lambda_over_d
+    if d_over_r0 <= 0:
+        return 0.0
+    if reach <= 0:
+        return 1.0
+    return min(1.0, KOLMOGOROV_HALO * (d_over_r0 / reach) ** (5.0 / 3.0))
+
+
+def field_oversampling(n_sub: int, n_pupil_px: int, pupil_pitches: float, modulation_lambda_over_d: float,
+                       d_over_r0: float = 0.0) -> int:
     """The factor u (a divisor of the phase samples per subaperture) by which the diffractive model
     samples the pupil field more finely than the subapertures: the smallest u for which the field has
-    FIELD_SAMPLES_PER_PITCH samples per DM pitch and the focal plane (n_sub u / 2 lambda/D in each
-    direction) holds the modulation circle plus FOCAL_MARGIN_LAMBDA_OVER_D.
+    FIELD_SAMPLES_PER_PITCH samples per DM pitch, the focal plane (n_sub u / 2 lambda/D in each
+    direction) holds the modulation circle plus FOCAL_MARGIN_LAMBDA_OVER_D, and the seeing halo of
+    `d_over_r0` (D / r0 at the sensing wavelength) loses at most MAX_HALO_OUTSIDE past its edge.
 
     Why: sampled at the subapertures only, the field exp(i phi) aliases the DM's highest spatial
-    frequencies and the light the modulation throws past the focal plane's edge wraps onto the
-    opposite facet; on PAPYRUS's 15-pitch DM that made 16 subapertures (and 15, 18) diverge while 20
-    and 30 closed. Raises ConfigError when no divisor of n_pupil_px / n_sub is fine enough, naming
-    the nearest telescope.n_pupil_px that is."""
+    frequencies, and the light the modulation and the turbulence throw past the focal plane's edge
+    wraps onto the opposite facet: on PAPYRUS's 15-pitch DM that made 16 subapertures (and 15, 18)
+    diverge while 20 and 30 closed, and at r0 = 0.05 m the 16x16 model with u = 2 diverged where u = 4
+    closed. Raises ConfigError when no divisor of n_pupil_px / n_sub is fine enough, naming the
+    nearest telescope.n_pupil_px that is."""
     from po4ao.common.config import ConfigError
 
     need = max(FIELD_SAMPLES_PER_PITCH * pupil_pitches, 2.0 * (modulation_lambda_over_d + FOCAL_MARGIN_LAMBDA_OVER_D))
+
+    def fits(n_field: int) -> bool:
+        return n_field >= need - 1e-9 and halo_outside(n_field, modulation_lambda_over_d, d_over_r0) <= MAX_HALO_OUTSIDE
+
     p = n_pupil_px // n_sub
     for u in range(1, p + 1):
-        if p % u == 0 and n_sub * u >= need - 1e-9:
+        if p % u == 0 and fits(n_sub * u):
             return u
-    u_min = math.ceil((need - 1e-9) / n_sub)
+    u_min = next(u for u in range(1, 10_000) if fits(n_sub * u))
+    halo = halo_outside(n_pupil_px, modulation_lambda_over_d, d_over_r0)
     raise ConfigError(
         f"wfs.model 'diffractive' needs at least {need:g} field samples across the pupil ({FIELD_SAMPLES_PER_PITCH} per DM "
         f"pitch: {FIELD_SAMPLES_PER_PITCH} x dm.pupil_pitches = {FIELD_SAMPLES_PER_PITCH * pupil_pitches:g}; a focal plane "
-        f"holding the modulation + {FOCAL_MARGIN_LAMBDA_OVER_D:g} lambda/D: {2.0 * (modulation_lambda_over_d + FOCAL_MARGIN_LAMBDA_OVER_D):g}); "
-        f"telescope.n_pupil_px = {n_pupil_px} gives at most {n_pupil_px} with wfs.n_sub = {n_sub}: "
+        f"holding the modulation + {FOCAL_MARGIN_LAMBDA_OVER_D:g} lambda/D: {2.0 * (modulation_lambda_over_d + FOCAL_MARGIN_LAMBDA_OVER_D):g}), "
+        f"and enough that the seeing halo at D/r0 = {d_over_r0:.1f} (at the sensing wavelength) loses at most "
+        f"{MAX_HALO_OUTSIDE:.0%} past the focal plane's edge ({halo:.1%} with {n_pupil_px}); telescope.n_pupil_px = "
+        f"{n_pupil_px} gives at most {n_pupil_px} with wfs.n_sub = {n_sub}: "
         f"use telescope.n_pupil_px = {n_sub * u_min} (or a multiple of it)")
 
 
@@ -153,9 +185,10 @@ class DiffractivePyramid(_PyramidBase):
         wavelength_m: float,
         n_modulation_points: int,
         pupil_pitches: float,
+        d_over_r0: float = 0.0,
     ):
         super().__init__(pupil, n_sub, modulation_lambda_over_d, wavelength_m)
-        self.u = field_oversampling(n_sub, pupil.n_px, pupil_pitches, modulation_lambda_over_d)
+        self.u = field_oversampling(n_sub, pupil.n_px, pupil_pitches, modulation_lambda_over_d, d_over_r0)
         """Field samples per subaperture, across [-]."""
         n = n_sub * self.u
         M = 2 * n

@@ -21,7 +21,7 @@ from po4ao.common.config import Config
 from po4ao.common.geometry import DMGeometry
 
 from ..calibration import Calibration, calibrate
-from .atmosphere import R0_WAVELENGTH_M, Atmosphere
+from .atmosphere import R0_WAVELENGTH_M, Atmosphere, r0_at
 from .detector import EMCCD, photons_per_frame
 from .dm import DeformableMirror
 from .modal_basis import MODE_RMS_M, kl_basis, pupil_phase_covariance
@@ -100,7 +100,7 @@ class AOSystem:
             self.wfs = GeometricPyramid(self.pupil, w.n_sub, w.modulation_lambda_over_d, w.wavelength_m)
         else:
             self.wfs = DiffractivePyramid(self.pupil, w.n_sub, w.modulation_lambda_over_d, w.wavelength_m, w.n_modulation_points,
-                                          cfg.dm.pupil_pitches)
+                                          cfg.dm.pupil_pitches, t.diameter_m / r0_at(a.r0_m, w.wavelength_m))
         self.detector = EMCCD(w.read_noise_e, w.emccd_excess_noise)
         self.photons = photons_per_frame(
             cfg.star.magnitude, cfg.star.zero_point_ph_s_m2_nm, w.band_nm, t.diameter_m, t.central_obstruction, w.throughput, self.dt_s
