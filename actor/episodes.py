@@ -26,6 +26,10 @@
   observation power of the last `guard_reference_episodes` episodes that were not guarded. The
   version that tripped stays out, and so does any other, until weights with a newer version and
   trained_on_episode >= the tripped episode are in;
+- operator (`configure`, `restart_warmup`, applied at an episode boundary): the integrator law's
+  gain; `hold` keeps newer policy versions waiting (the newest kept, installed at the first boundary
+  after the hold ends); a warm-up restart runs `warmup_episodes` episodes of warm-up again from the
+  next episode, the noise schedule from its start (sigma_max), policy and guard state kept;
 - every episode becomes one `ReplayChunk` (obs, the DM's actions, frames, flags, warm-up, policy
   version), shipped once its last row is final (the next Obs came): the record is the message, its
   envelope (loop, session, seq) left for the `ReplaySender` to stamp. An episode spans
@@ -95,8 +99,16 @@ class EpisodeRunner:
         self._v32 = np.zeros(n_act, np.float32)
         self.episode = 0
         """The open episode's number (episodes closed so far, unless resumed) [-]."""
+        self.warmup_start = 0
+        """The first episode of the last warm-up (a restart moves it) [-] ..."""
         self.warmup_end = hp.warmup_episodes
-        """Episodes before this one are warm-up (0 after a resume) [-]."""
+        """... and the episode after it: episodes in [warmup_start, warmup_end) are warm-up (none after a resume) [-]."""
+        self.warmup_restarts = 0
+        """Warm-ups the operator restarted [-]."""
+        self.restart_due = False
+        """A warm-up restart waits for the next episode start."""
+        self.hold = False
+        """The operator holds the policy in the loop: newer versions wait (`offer_policy` keeps the newest)."""
         self._started = False
         self._pending: tuple[Any, int, int] | None = None  # (built policy, version, trained_on_episode)
         self._finished: deque[ReplayChunk] = deque()
@@ -138,11 +150,17 @@ class EpisodeRunner:
     # -- state ---------------------------------------------------------------------------------------
     @property
     def phase(self) -> str:
-        return "warmup" if self.episode < self.warmup_end else "policy"
+        return "warmup" if self.warmup_start <= self.episode < self.warmup_end else "policy"
 
     @property
     def policy_version(self) -> int:
         return self.po4ao.version
+
+    @property
+    def waiting_version(self) -> int:
+        """The version of the policy waiting for an episode boundary (0: none) [-]."""
+        pending = self._pending
+        return pending[1] if pending is not None else 0
 
     @property
     def controller(self) -> str:
@@ -156,10 +174,12 @@ class EpisodeRunner:
         """The runner's counters for the status: rows by flag, refill, corrections, resume, rows not shipped."""
         return {**self.dm.counts(), "history_refill_frames": self.history_refill_frames,
                 "action_corrections": self.action_corrections, "resumed_version": self.resumed_version,
-                "unshipped_rows": self.unshipped_rows, "dither_frames": self.dither_frames}
+                "unshipped_rows": self.unshipped_rows, "dither_frames": self.dither_frames,
+                "warmup_restarts": self.warmup_restarts}
 
     def noise_sigma(self, episode: int) -> float:
-        """Exploration-noise rms per actuator in warm-up episode `episode`, before the projection on
+        """Exploration-noise rms per actuator in warm-up episode `episode` (counted from the warm-up's
+        start: 0 is its first), before the projection on
         the controlled modes (which keeps sqrt(n_controlled / n_act) of it) [command units]."""
         n = self.hp.warmup_episodes
         return self.hp.warmup_noise * FULL_STROKE * max(0.0, 1.0 - episode / n) if episode < n else 0.0
@@ -169,7 +189,7 @@ class EpisodeRunner:
         [command units]: dither_sigma x full stroke in a dither_fraction share of the policy episodes,
         evenly spread (episode e is one when floor((e + 1) f) > floor(e f)), else 0."""
         f, sigma = self.hp.dither_fraction, self.hp.dither_sigma
-        if f <= 0 or sigma <= 0 or episode < self.warmup_end:
+        if f <= 0 or sigma <= 0 or self.warmup_start <= episode < self.warmup_end:
             return 0.0
         return sigma * FULL_STROKE if int(np.floor((episode + 1) * f)) > int(np.floor(episode * f)) else 0.0
 
@@ -178,7 +198,7 @@ class EpisodeRunner:
         return self.tripped_episode >= 0 and not (p.version > self.suspended_version and p.trained_on >= self.tripped_episode)
 
     def _start_episode(self, frame: int) -> None:
-        if self._pending is not None:
+        if self._pending is not None and not self.hold:
             policy, version, trained_on = self._pending
             self._pending = None
             self.po4ao.install(policy, version, trained_on)
@@ -191,13 +211,18 @@ class EpisodeRunner:
                 log.info("resuming on policy version %d (trained on episodes up to %d): no warm-up, episodes from %d; "
                          "the integrator answers until %d frames of history are in", self.po4ao.version,
                          self.po4ao.trained_on, self.episode, self.k + 1)
+        if self.restart_due:  # the operator's new warm-up starts with this episode
+            self.restart_due = False
+            self.warmup_start, self.warmup_end = self.episode, self.episode + self.hp.warmup_episodes
+            self.warmup_restarts += 1
+            log.info("warm-up restarted: episodes %d to %d", self.warmup_start, self.warmup_end - 1)
         if self.tripped_episode >= 0 and not self._suspended():
             self.tripped_episode, self.suspended_version = -1, 0  # weights trained on the tripped episode are in
         self._first_frame = frame
         self._n = 0
         self._guarded = False
         self._over = 0
-        self._sigma = self.noise_sigma(self.episode) if self.phase == "warmup" else 0.0
+        self._sigma = self.noise_sigma(self.episode - self.warmup_start) if self.phase == "warmup" else 0.0
         self._use_policy = self.phase == "policy" and self.po4ao.policy is not None and not self._suspended()
         self._dither = self.dither_sigma(self.episode) if self._use_policy else 0.0
         self._dither_rng = np.random.default_rng([self.hp.seed, DITHER_STREAM, self.episode]) if self._dither else None
@@ -333,6 +358,38 @@ class EpisodeRunner:
             flags=self._flags[:n].copy(), warmup=warm, policy_version=self.po4ao.version if self._use_policy else 0))
         self.episode += 1
         self._n = 0
+
+    # -- switching and the operator ------------------------------------------------------------------
+    def at_boundary(self, obs: Obs) -> bool:
+        """Obs t would open a new episode: the first one, a new plant session, or past the episode's span."""
+        return not self._n or obs.session != self.dm.session or obs.frame >= self._first_frame + self.T
+
+    def park(self, obs: Obs) -> None:
+        """Obs t goes to another runner: row t-1 final with it, the open episode closed (shipped when
+        it holds a training window, k + 2 rows; else dropped, `unshipped_rows`), no row left open.
+        Given an Obs again, the runner opens a new episode and refills its history."""
+        self.dm.arrive(obs)
+        n = self._n
+        if n:
+            self._act[n - 1] = self.dm.action
+            self._flags[n - 1] = self.dm.flag
+            if n >= self.k + 2:
+                self._close_episode()
+            else:
+                self.unshipped_rows += n
+                self._n = 0
+        self._expected_in = False
+        self.dm.release()
+
+    def configure(self, gain: float, leak: float, hold: bool) -> None:
+        """The operator's settings: the integrator law's gain (warm-up, guard, refill) [-] and the hold;
+        the leak stays control.leak (the dynamics model learned the loop with it)."""
+        self.integrator.gain = float(gain)
+        self.hold = bool(hold)
+
+    def restart_warmup(self) -> None:
+        """A new warm-up of `warmup_episodes` episodes from the next episode start."""
+        self.restart_due = True
 
     def finish(self) -> None:
         """At stop: close the open episode, its last row MISSING (no Obs will say what the DM did), if

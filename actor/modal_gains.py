@@ -207,6 +207,10 @@ class ModalGainsRunner(NoLearning):
     def prepare_next(self) -> bool:
         return False  # the law needs o_t: nothing to do ahead
 
+    def park(self, obs: Obs) -> None:
+        super().park(obs)
+        self._n = 0  # a tuning takes an unbroken series of c_t: recording starts again when back in the loop
+
 
 
 __all__ = ["ModalGainsRunner"]

@@ -83,6 +83,11 @@ class DMFollower:
         """This actor answered the last Obs (FLAG_POLICY or FLAG_INTEGRATOR: who did)."""
         self._answer = flag
 
+    def release(self) -> None:
+        """Another runner follows the DM from the next Obs on (a controller switch): no open row is
+        left here, and the next Obs this follower sees starts afresh, as a first one (no row before it)."""
+        self.frame, self.session, self._answer, self.run = -1, None, -1, 0
+
     def counts(self) -> dict[str, int]:
         """Final rows by flag, as status counters `rows_<flag>` [frames]."""
         return {f"rows_{name}": int(n) for name, n in zip(REPLAY_FLAGS, self.rows)}

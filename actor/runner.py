@@ -9,7 +9,9 @@
   `po4ao.actor.predictive.PredictiveRunner` (`--controller predictive`): the linear baselines of the
   controller benchmark, tuned or fitted from the loop's own telemetry; no replay either.
 
-All implement every member, so the frame loop never asks what a runner can do.
+All implement every member, so the frame loop never asks what a runner can do. The actor drives
+them through `po4ao.actor.switching.SwitchingRunner`, which hands the loop from one to another at an
+episode boundary (`at_boundary`, `park`) and passes the operator's settings on (`configure`).
 """
 
 from __future__ import annotations
@@ -84,11 +86,24 @@ class Runner(Protocol):
     def offer_policy(self, policy: Any, version: int, trained_on_episode: int = -1) -> bool:
         """Keep a built policy for the next episode boundary if it is newer; False (refused) otherwise."""
 
+    def at_boundary(self, obs: Obs) -> bool:
+        """Whether Obs t would open a new episode (the point where another runner may take the loop)."""
+
+    def park(self, obs: Obs) -> None:
+        """Obs t (at a boundary) goes to another runner: row t-1 is final with it, the open episode
+        is closed (shipped where it holds a training window), and no row is left open; given an Obs
+        later, this runner starts afresh (a new episode, its history refilled)."""
+
+    def configure(self, gain: float, leak: float, hold: bool) -> None:
+        """The operator's settings, at an episode boundary: each runner takes what applies to its law
+        (gain, leak [-] of the integrator law; hold: keep newer policy versions waiting)."""
+
 
 class NoLearning:
     """The members every runner that learns nothing shares (the integrator and the linear
     baselines): no replay, no policy; the last row is missing at stop (no Obs will say what the DM
-    did). Needs `self.dm` (a DMFollower)."""
+    did); an episode boundary every `episode_frames` answered frames. Needs `self.dm` (a DMFollower)
+    and `self._in_episode` (answered frames of the open episode)."""
 
     def take_finished(self) -> None:
         return None
@@ -102,6 +117,16 @@ class NoLearning:
 
     def offer_policy(self, policy: Any, version: int, trained_on_episode: int = -1) -> bool:
         return False
+
+    def at_boundary(self, obs: Obs) -> bool:
+        return self._in_episode == 0  # episodes count answered frames
+
+    def park(self, obs: Obs) -> None:
+        self.dm.arrive(obs)  # row t-1 final (its flag from Obs t's applied_source)
+        self.dm.release()
+
+    def configure(self, gain: float, leak: float, hold: bool) -> None:
+        return None  # the linear baselines keep their tuned or fitted law
 
 
 class IntegratorRunner(NoLearning):
@@ -146,6 +171,11 @@ class IntegratorRunner(NoLearning):
 
     def prepare_next(self) -> bool:
         return False  # the integrator needs o_t: nothing to do ahead
+
+    def configure(self, gain: float, leak: float, hold: bool) -> None:
+        """The operator's gain and leak [-] from this frame on (the DM's rows are then read with the new leak)."""
+        self.gain, self.leak = float(gain), float(leak)
+        self.dm.leak = self.leak
 
 
 

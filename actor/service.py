@@ -3,7 +3,9 @@
 Wiring: the calibration link (the plant's mask, modal basis, rate), the frames link (`ObsGate` in,
 `CommandOut` out, `po4ao.actor.frames`), the replay link's sending end (`ReplaySender`), the
 policy link's receiving end (`PolicyClient`), the runner (`po4ao.actor.runner`: PO4AO's
-`EpisodeRunner` or the plain `IntegratorRunner`), the counters and the status.
+`EpisodeRunner`, the plain `IntegratorRunner`, the baselines, behind `po4ao.actor.switching.SwitchingRunner`),
+the control link's server (`actor/control`: the operator switches the controller and sets the
+integrator law, applied at the runner's episode boundaries), the counters and the status.
 
 Every frame it takes the newest `Obs` from `plant/obs` (older ones still waiting enter the runner's
 history first, `Runner.observe`: a skipped frame's observation is part of the next state), the
@@ -37,6 +39,7 @@ from po4ao.common.service.counting import merged
 from po4ao.common.service.latency import LatencyRing
 from po4ao.common.service.options import Invocation, OptionError, ServiceCommand
 from po4ao.common.transport.calibration_link import fetch_calibration
+from po4ao.common.transport.control_link import ControlRefused, ControlServer
 from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.policy_link import PolicyClient
 from po4ao.common.transport.replay_link import ReplaySender
@@ -47,6 +50,7 @@ from .frames import ActorCounters, CommandOut, ObsGate
 from .options import ActorOptions
 from .placement import LOOP_PRIORITY, place_actor
 from .runner import Runner, make_runner
+from .switching import SwitchingRunner
 
 log = logging.getLogger("po4ao.actor")
 
@@ -70,7 +74,8 @@ WAIT_PLANT_TOKEN_S = 10.0
 class ActorService:
     """The actor on a bus (`Bus` or `FakeBus`). `run()` returns the summary, or None when no
     calibration came. `runner_factory(cfg, mask, modal_basis, n_controlled)` replaces
-    `make_runner(opts.controller, ...)` (tests)."""
+    `make_runner(opts.controller, ...)` for the runner it starts with (tests); the controllers the
+    operator switches to are built with `make_runner`."""
 
     def __init__(self, cfg: config_mod.Config, bus: Any, keys: Keys, opts: ActorOptions, *,
                  stop: threading.Event | None = None, runner_factory: Callable[..., Runner] | None = None,
@@ -84,6 +89,7 @@ class ActorService:
             from .inference import choose  # torch: only for the learned controller
 
             path = choose(opts.inference, opts.precision, opts.device)
+        self._path = path
         self._make_runner = runner_factory or functools.partial(make_runner, opts.controller, path=path)
         self.inference_path = "none"
         """The policy's inference path and why (the start-up log's "inference: ..." line)."""
@@ -94,7 +100,8 @@ class ActorService:
         self.frame_log = FrameLog(recorder or Recorder("actor", None), cfg.po4ao.episode_frames)
         self.latency = LatencyRing(LATENCY_RING)
         self.step_time = LatencyRing(LATENCY_RING)
-        self.runner: Runner | None = None
+        self.runner: SwitchingRunner | None = None
+        self.control = ControlServer(bus, keys, "actor", self._control, self._control_state, logger=log)
         self.gate: ObsGate | None = None
         self.commands: CommandOut | None = None
         self.n_act = 0
@@ -109,6 +116,7 @@ class ActorService:
     # -- run --------------------------------------------------------------------------------------
     def run(self) -> dict[str, Any] | None:
         status = StatusPublisher(self.bus, self.keys, "actor", self._snapshot, self.cfg.plant.status_period_s).start()
+        self.control.start()
         try:
             cal = fetch_calibration(self.bus, self.keys, timeout_s=self.opts.wait_plant, stop=self.stop, logger=log)
             if cal is None:
@@ -128,6 +136,7 @@ class ActorService:
             return self.summary()
         finally:
             self.state = "stopped"
+            self.control.close()
             status.stop(final=True)
 
     def _set_up(self, cal) -> None:
@@ -136,15 +145,38 @@ class ActorService:
         mask = np.array(cal.mask, dtype=bool)
         self.n_act = int(mask.sum())
         self._period_ns = int(1e9 / cal.loop_hz)
-        self.runner = self._make_runner(self.cfg, mask, np.array(cal.modal_basis, dtype=np.float32), int(cal.n_controlled))
+        basis, n_controlled = np.array(cal.modal_basis, dtype=np.float32), int(cal.n_controlled)
+        first: Runner = self._make_runner(self.cfg, mask, basis, n_controlled)
+        build = functools.partial(self._build_runner, mask=mask, basis=basis, n_controlled=n_controlled)
+        self.runner = SwitchingRunner(first, self.opts.controller, build, self.cfg, learning=self.learning)
         self.gate = ObsGate(self.keys, self.n_act, self.counters, log)
         self.commands = CommandOut(self.keys, self.bus.zid, self.n_act, self.counters)
         log.info("actor ready: loop %r, controller %s, %d actuators, %d controlled modes, %.0f Hz, delay %d frames",
                  self.keys.loop_name, self.opts.controller, self.n_act, cal.n_controlled, cal.loop_hz, cal.delay_frames)
-        po4ao = getattr(self.runner, "po4ao", None)
+        po4ao = getattr(first, "po4ao", None)
         if po4ao is not None:
-            self.inference_path = po4ao.describe(int(np.shape(self.runner.modal_q)[1]))
+            self.inference_path = po4ao.describe(int(np.shape(first.modal_q)[1]))
             log.info("inference: %s", self.inference_path)
+
+    def _build_runner(self, controller: str, *, mask: np.ndarray, basis: np.ndarray, n_controlled: int) -> Runner:
+        """A runner the operator switches to (on the switching runner's builder thread)."""
+        runner = make_runner(controller, self.cfg, mask, basis, n_controlled, path=self._path)
+        log.info("built the %s runner: it takes the loop at the next episode boundary", controller)
+        return runner
+
+    # -- control (the control link's thread) ------------------------------------------------------
+    def _control(self, req):
+        if self.runner is None:
+            raise ControlRefused("action", f"the actor is not in the loop yet ({self.state}: waiting for the plant)")
+        return self.runner.handle(req)
+
+    def _control_state(self) -> dict[str, Any]:
+        r = self.runner
+        if r is None:
+            return {"controller": self.opts.controller, "controller_requested": self.opts.controller,
+                    "gain": self.cfg.control.gain, "leak": self.cfg.control.leak, "hold": False,
+                    "warmup_requested": False, "policy_version": 0, "episode": 0, "phase": self.state}
+        return r.state()
 
     def _join_loop(self):
         """Start the links, then declare this session's actor token: the plant may start frame 0."""
@@ -193,6 +225,7 @@ class ActorService:
         offer, lat_add, step_add, clock = runner.offer_policy, self.latency.add, self.step_time.add, time.perf_counter_ns
         period_ns, limit, rr_on = self._period_ns, self.opts.frames, rr.enabled
         guard_events, in_loop, overwritten = runner.guard_events, runner.policy_version, obs_sub.dropped
+        switches = runner.switches
         spin, spin_from, spin_until = self.spin_wait, 0, 0
         spin_lead_ns = min(SPIN_LEAD_NS, int(SPIN_LEAD_MAX_FRACTION * period_ns))
         gc.collect()
@@ -242,6 +275,9 @@ class ActorService:
             if runner.guard_events != guard_events:
                 guard_events = runner.guard_events
                 self._log_guard(obs.frame)
+            if runner.switches != switches:  # another runner took the loop: not a policy swap
+                switches, in_loop = runner.switches, runner.policy_version
+                self._log_switch()
             if runner.policy_version != in_loop:  # a new policy took over at this boundary
                 in_loop = runner.policy_version
                 c.policy_swaps += 1
@@ -261,8 +297,13 @@ class ActorService:
             n += 1
         return n
 
+    def _log_switch(self) -> None:
+        frame, episode, was, now = self.runner.last_switch
+        log.info("controller switch at frame %d, episode %d: %s -> %s (switches: %d)", frame, episode, was, now,
+                 self.runner.switches)
+
     def _log_guard(self, frame: int) -> None:
-        r = self.runner
+        r = self.runner.runner("po4ao") or self.runner  # the guard's runner: episodes in its numbering
         log.warning("divergence guard at frame %d: %s; the integrator runs the rest of episode %d and policy "
                     "version %d stays out of the loop until a newer one trained on episode %d arrives (guard events: %d)",
                     frame, r.guard_reason, r.episode, r.suspended_version, r.episode, r.guard_events)
@@ -277,14 +318,18 @@ class ActorService:
         times = {**self.latency.stats_us("latency_us", last), **self.step_time.stats_us("step_us", last)}
         if self.latency.n:
             times["latency_us_max_ever"] = self.latency.max_ns / 1e3
-        return merged(self.counters.status(), self.replay.status(), self.policy.counters.status(), runner, times)
+        return merged(self.counters.status(), self.replay.status(), self.policy.counters.status(), runner, times,
+                      self.control.status())
 
     def _snapshot(self) -> tuple[str, dict, str]:
         r = self.runner
         state = self.state if self.state != "running" or r is None else r.phase
-        msg = f"{self.cfg.name}, controller {self.opts.controller}"
-        if r is not None:
-            msg += f", {r.controller} in the loop, policy {r.policy_version}"
+        if r is None:
+            msg = f"{self.cfg.name}, controller {self.opts.controller}"
+        else:
+            s = r.state()
+            msg = (f"{self.cfg.name}, controller {s['controller_requested']}, {s['controller']} in the loop, "
+                   f"policy {r.policy_version}, {r.controller} answering")
         return state, self.status(), msg
 
     def summary(self) -> dict[str, Any]:
@@ -293,6 +338,7 @@ class ActorService:
             "scenario": self.cfg.name,
             "loop": self.keys.loop_name,
             "controller": self.opts.controller,
+            "controller_at_stop": r.in_loop if r is not None else "none",
             "phase": r.phase if r is not None else "none",
             "in_loop": r.controller if r is not None else "none",
             "n_act": self.n_act,

@@ -15,6 +15,7 @@ COMMANDS = {
     "run": ("po4ao.compose.run", "the paper's comparison in one command: integrator vs PO4AO on identical turbulence, then the report"),
     "bench": ("po4ao.compose.bench", "the controller benchmark: integrator, best gain, modal gains, predictive and PO4AO on every scenario and seed, then the tables"),
     "up": ("po4ao.compose.up", "start plant, actor and learner for live use; Ctrl-C stops them"),
+    "console": ("po4ao.console.server", "the operator console of a running loop: a web page with its live state and controls"),
     "analyze": ("po4ao.analysis.analyze", "the paper's telemetry analyses of a run folder (figures + JSON)"),
 }
 

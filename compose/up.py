@@ -12,6 +12,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import socket
 import sys
 import time
 from dataclasses import dataclass, field
@@ -22,10 +23,11 @@ from po4ao.common import config as config_mod
 from po4ao.common.transport.bus_types import DEFAULT_ENDPOINT
 from po4ao.common.rerun_log import Fleet, parse_target
 
-from .children import ChildFailed, Children
+from .children import ChildFailed, Children, console_script
 from .launch import Watch, core_plan, start_services
 from po4ao.actor.options import CONTROLLERS, ActorOptions
 from po4ao.common.service.options import add_options, options_from_args
+from po4ao.console.options import DEFAULT_PORT as CONSOLE_PORT
 from po4ao.learner.options import LearnerOptions
 from po4ao.plant.options import PlantOptions
 
@@ -50,6 +52,10 @@ class UpOptions:
     """Where the learner trains: auto (CUDA if present), cpu or cuda."""
     start_timeout_s: float = 180.0
     """Longest wait for the services' liveliness tokens [s]."""
+    console: bool = False
+    """Serve the operator console too (`po4ao console`, on 127.0.0.1) and print its URL."""
+    console_port: int = CONSOLE_PORT
+    """HTTP port of the operator console (with --console)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -110,6 +116,9 @@ def main(argv: list[str] | None = None) -> int:
                     return 130
                 print(f"po4ao up: {', '.join(wanted)} running on loop {opts.loop!r}, plant at {opts.listen} "
                       f"(clients: --connect {opts.listen} --loop {opts.loop}); logs in {out}; Ctrl-C stops", flush=True)
+                if opts.console:
+                    if not start_console(children, opts, out, fleet.url, stop):
+                        return 130
                 last = 0.0
                 while not stop.wait(0.25):
                     children.check("while up")
@@ -135,4 +144,32 @@ def main(argv: list[str] | None = None) -> int:
     return 1 if bad else 0
 
 
-__all__ = ["UpOptions", "build_parser", "main"]
+def start_console(children: Children, opts: UpOptions, out: Path, rerun_url: str | None, stop, timeout_s: float = 60.0) -> bool:
+    """Start `po4ao console` on the loop and print its URL once its port answers (False: stopped
+    meanwhile). Raises ChildFailed if it dies, TimeoutError after `timeout_s` [s]."""
+    from po4ao.console.server import url
+
+    argv = [console_script("po4ao"), "console", "--loop", opts.loop, "--connect", opts.listen,
+            "--port", str(opts.console_port)]
+    for ep in opts.connect:
+        argv += ["--connect", ep]
+    if rerun_url:
+        argv += ["--rerun-url", rerun_url]
+    children.start("console", argv, out / "console.log")
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", opts.console_port), timeout=0.5).close()
+            break
+        except OSError:
+            pass
+        if stop.wait(0.2):
+            return False
+        children.check("while the console starts")
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"the console did not answer on port {opts.console_port} within {timeout_s:.0f} s")
+    print(f"po4ao up: operator console at {url('127.0.0.1', opts.console_port)}", flush=True)
+    return True
+
+
+__all__ = ["UpOptions", "build_parser", "main", "start_console"]

@@ -15,6 +15,10 @@ replay); after each it publishes `PolicyWeights` (version = trainer.version, inc
 restarts) and checkpoints every `--checkpoint-every` seconds and at exit. Status (~1 Hz: replay,
 version, losses, cycle time, gaps, rejections) comes from its own thread.
 
+An operator console (`learner/control`, po4ao.common.transport.control_link) can pause training
+(after the current cycle: no further cycles, the replay still received and added; state 'paused'),
+resume it (now), and ask for a checkpoint (after the current cycle; only with --checkpoint).
+
 `--device auto` trains on CUDA when torch sees a GPU, else on the CPU; `--cpu N` (or a set: 0-3,
 0,2,5) pins the process to those cores (on the CPU: the training threads, one torch thread per core
 unless --threads; with CUDA: the host thread); `--precision auto` trains under bf16 autocast where
@@ -41,8 +45,9 @@ from po4ao.common.service.affinity import AffinityError, describe_cpus, pin_to_c
 from po4ao.common.service.counting import Counters, merged
 from po4ao.common.service.options import Invocation, OptionError, ServiceCommand
 from po4ao.common.transport.calibration_link import fetch_calibration
+from po4ao.common.transport.control_link import ControlRefused, ControlServer
 from po4ao.common.transport.keys import Keys
-from po4ao.common.transport.messages import REPLAY_FLAGS, ReplayChunk
+from po4ao.common.transport.messages import REPLAY_FLAGS, ControlRequest, ReplayChunk
 from po4ao.common.transport.policy_link import PolicyPublisher
 from po4ao.common.transport.replay_link import ReplayReceiver
 from po4ao.common.transport.status_link import StatusPublisher
@@ -125,6 +130,13 @@ class LearnerService:
         """One row per training cycle (the learning curve of the run's summary)."""
         self.episodes: collections.deque[dict[str, Any]] = collections.deque(maxlen=HISTORY_CYCLES)
         """One row per episode added to the replay (the summary's `episodes`: where its windows went)."""
+        self.paused = False
+        """The operator paused training (`learner/control`): no cycle starts while it holds."""
+        self.checkpoint_requested = False
+        """The operator asked for a checkpoint: saved between cycles, then cleared."""
+        self._wake = threading.Event()
+        """Set by a control request: a paused loop looks again at once."""
+        self.control = ControlServer(bus, keys, "learner", self._on_control, self.control_state, logger=log)
         self.newest_frame = -1
         """Plant frame just after the newest replay frame received (the `frame` of the learner's rerun logs)."""
         self._t_start = self._newest_at = self._last_checkpoint = time.monotonic()
@@ -133,6 +145,7 @@ class LearnerService:
     def run(self) -> dict[str, Any] | None:
         k = self.keys
         status = StatusPublisher(self.bus, k, "learner", self._snapshot, self.cfg.plant.status_period_s).start()
+        self.control.start()
         try:
             self.replay.subscribe()  # first: chunks shipped while the Trainer is set up wait in the FIFO
             if self._make_trainer is None:
@@ -170,6 +183,7 @@ class LearnerService:
             return self.summary()
         finally:
             self.state = "stopped"
+            self.control.close()
             status.stop(final=True)
 
     def _number_after_the_loop(self) -> None:
@@ -197,7 +211,16 @@ class LearnerService:
         announced = False
         while not self.stop.is_set():
             self._add(self.replay.take())
+            if self.checkpoint_requested:
+                self.checkpoint_requested = False
+                self._save("operator request")
+            if self.paused:  # the replay still comes in and is added; no cycle starts
+                self.state = "paused"
+                self._wake.wait(0.1)
+                self._wake.clear()
+                continue
             if not t.warmup_done:
+                self.state = "waiting_warmup"
                 self.replay.wait(0.2)
                 continue
             if not announced:
@@ -307,13 +330,38 @@ class LearnerService:
         log.info("checkpoint (%s): version %d saved to %s in %.2f s", why, self.trainer.version,
                  self.opts.checkpoint, time.perf_counter() - t0)
 
+    # -- control (on Zenoh's thread: sets flags the training loop reads between cycles) -------------------
+    def _on_control(self, req: ControlRequest) -> tuple[str, str]:
+        """Actions 'pause', 'resume', 'checkpoint' ('state' is answered by the ControlServer)."""
+        between = "after the current cycle" if self.state in ("training", "pretraining") else "now"
+        if req.action == "pause":
+            self.paused = True
+            self._wake.set()
+            return between, "training paused: no further cycles (the replay is still received and stored)"
+        if req.action == "resume":
+            self.paused = False
+            self._wake.set()
+            return "now", "training resumed"
+        if self.opts.checkpoint is None:  # 'checkpoint'
+            raise ControlRefused("action", "no checkpoint file: the learner runs without --checkpoint")
+        self.checkpoint_requested = True
+        self._wake.set()
+        return between, f"checkpoint to {self.opts.checkpoint}"
+
+    def control_state(self) -> dict[str, Any]:
+        """The learner's control state."""
+        t = self.trainer
+        return {"paused": self.paused, "cycles": self.counters.cycles, "checkpoints": self.counters.checkpoints,
+                "version": int(t.version) if t is not None else 0, "checkpoint_requested": self.checkpoint_requested}
+
     # -- status ------------------------------------------------------------------------------------------
     def status(self) -> dict[str, float]:
         """The Status counters: the learner's, its links', the Trainer's version and last cycle's figures."""
         t = self.trainer
         trainer = {"policy_version": int(t.version) if t is not None else 0,
                    "warmup_done": int(bool(t.warmup_done)) if t is not None else 0}
-        c = merged(self.counters.status(), self.replay.status(), self.policy.counters.status(), trainer)
+        c = merged(self.counters.status(), self.replay.status(), self.policy.counters.status(), trainer,
+                   self.control.status(), {"paused": int(self.paused)})
         for k, v in self.last_stats.items():  # the Trainer's: dynamics_loss, policy_loss, cycle_s, replay_frames
             if k not in c and k != "version" and isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
                 c[k] = v

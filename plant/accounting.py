@@ -32,6 +32,9 @@ class PlantCounters(Counters):
     the telemetry marks each such frame (`plant/injected_drop`) [frames]."""
     stale_cmds: int = 0
     """Valid commands for an earlier frame: late, never applied out of order [messages]."""
+    overridden_cmds: int = 0
+    """Valid actor commands for the current frame that came in operator safe mode: taken, not applied
+    (the frame is the internal integrator's, counted in safe_mode_frames) [messages]."""
     rejected_cmds: Rejections = rejections("Cmd", log)
     """Commands refused, by reason ('publisher': a session holding no actor token; 'frame': for a
     future frame; else the decoding's reason) [messages]."""

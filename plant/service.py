@@ -19,6 +19,10 @@ Every Cmd is validated: schema, version, loop, shape, dtype, finite values; then
 name a session that held one of the loop's actor liveliness tokens (`alive/actor/<zid>`) when the
 Cmd arrived (an actor that answers its last frame and exits at once is still obeyed); then the frame. A rejected one is counted by reason ('publisher' for a foreign session), logged, and never
 reaches the DM.
+An operator console (`plant/control`, po4ao.common.transport.control_link) can put the plant in safe
+mode: from the next frame the internal integrator answers every frame, in both modes (the actor's
+commands still arrive, lockstep still waits for them, and they are counted in `overridden_cmds`, not
+applied) until it is turned off; then the actor's commands are applied again from the next frame.
 """
 
 from __future__ import annotations
@@ -33,9 +37,10 @@ import numpy as np
 from po4ao.common.service.options import Invocation, ServiceCommand
 from po4ao.common import config as config_mod
 from po4ao.common.service.affinity import lower_this_thread, try_realtime_priority
+from po4ao.common.transport.control_link import ControlServer
 from po4ao.common.transport.frame_codec import FrameReader, ObsWriter
 from po4ao.common.transport.keys import Keys
-from po4ao.common.transport.messages import Calibration, Cmd, MessageError, Science, Status, encode
+from po4ao.common.transport.messages import Calibration, Cmd, ControlRequest, MessageError, Science, Status, encode
 from po4ao.common.rerun_log import ColumnBuffer, Recorder
 from po4ao.common.service.counting import merged
 from po4ao.common.telemetry import TelemetryWriter
@@ -96,6 +101,10 @@ class PlantService:
         self.counts = PlantCounters()
         self.timing = LoopTiming(stepper.stats_from)
         self.safe_mode = False
+        """The internal integrator drives the DM now (for any reason)."""
+        self.operator_safe_mode = False
+        """The operator asked for safe mode (`plant/control`): read once per frame, before its Obs."""
+        self.control: ControlServer | None = None
         self._no_cmd = False
         """Lockstep: the last frame had no command in time (the next one waits only a short grace)."""
         p = self.cfg.plant
@@ -161,6 +170,7 @@ class PlantService:
         self._obs_writer = ObsWriter(loop=k.loop_name, session=bus.zid, n_act=self.n_act)
         self._cmd_reader = FrameReader(Cmd, loop=k.loop_name, n_act=self.n_act)
         bus.queryable(k.calibration, lambda _payload: calibration)
+        self.control = ControlServer(bus, k, "plant", self._on_control, self.control_state, logger=log).start()
         bus.watch_liveliness(k.alive_any("actor"), self._on_actor)
         bus.liveliness_token(k.alive("plant"))
         bus.liveliness_token(k.alive_token("plant", bus.zid))  # names this session: the actor takes Obs only from it
@@ -171,13 +181,16 @@ class PlantService:
         if self.injector.enabled:
             log.warning("fault injection: %.1f %% of the actor's commands discarded, in bursts of 1 .. %d frames",
                         100 * self.injector.fraction, self.injector.max_burst)
-        if self.cfg.plant.mode == "lockstep":
-            self._wait_for_actor()
-            self.state = "running"
-            self._run_lockstep()
-        else:
-            self.state = "running"
-            self._run_realtime()
+        try:
+            if self.cfg.plant.mode == "lockstep":
+                self._wait_for_actor()
+                self.state = "running"
+                self._run_lockstep()
+            else:
+                self.state = "running"
+                self._run_realtime()
+        finally:
+            self.control.close()
         self.state = "stopped"
         self._flush_rerun()
         self._publish_status(force=True)
@@ -213,10 +226,16 @@ class PlantService:
         return self.clock.perf_counter_ns()
 
     def _publish_science(self, f) -> None:
-        sci = self.system.science
-        img = (sci.cut(f.psf) / sci.peak_dl).astype(np.float32)
-        self._science_pub.put(encode(Science(loop=self.keys.loop_name, session=self.bus.zid, seq=self._seq["science"], frame=f.frame,
-                                             strehl=float(sci.strehl(f.psf)), strehl_long=float(sci.strehl()), psf=img)))
+        """The science frame of `f`, with the residual map, the DM's command and the long exposure
+        (from the system's state before `prefetch` moves it on; every science.decimation frames)."""
+        system, sci = self.system, self.system.science
+        peak, long_exposure = sci.peak_dl, sci.long_exposure()
+        self._science_pub.put(encode(Science(
+            loop=self.keys.loop_name, session=self.bus.zid, seq=self._seq["science"], frame=f.frame,
+            strehl=float(sci.strehl(f.psf)), strehl_long=float(long_exposure.max() / peak),
+            psf=(sci.cut(f.psf) / peak).astype(np.float32), residual_nm=float(f.residual_nm),
+            residual_map=(system.last_residual * 1e9).astype(np.float32), command=self.stepper.applied_command,
+            psf_long=(sci.cut(long_exposure) / peak).astype(np.float32))))
         self._seq["science"] += 1
 
     def _take_cmd(self, frame: int, deadline: float) -> tuple[Cmd, int] | tuple[None, None]:
@@ -290,6 +309,13 @@ class PlantService:
             source = "actor" if held.ticks == 0 else "held"
             self.stepper.advance(command, policy_version=held.version, source=source, answered=held.frame, injected=injected)
 
+    def _operator_frame(self, frame: int, cmd: Cmd | None, latency_ns: int | None) -> np.ndarray:
+        """Frame `frame` in operator safe mode: the internal integrator's, the actor's `cmd` (timed) not applied."""
+        self.counts.overridden_cmds += cmd is not None
+        self.timing.frame(frame, latency_ns, False, False)
+        self._set_safe_mode(True, "the operator asked for it")
+        return self.stepper.internal_command()
+
     def _safe_frame(self, frame: int, why: str, dropped: bool = False) -> np.ndarray:
         """Frame `frame` goes to the internal integrator (safe mode); `dropped`: a live actor missed it."""
         self.counts.dropped_frames += dropped
@@ -334,6 +360,7 @@ class PlantService:
                 next_step = max(next_step + period, clock.perf_counter())
                 clock.sleep_until(next_step)
             frame = self.stepper.current.frame
+            operator = self.operator_safe_mode  # a request during the frame takes effect at the next one
             t_pub = self._publish_obs()
             if ahead:  # the same frames as without (the delay hides v_t from frame t + 1); the numba
                 self.stepper.prefetch()  # kernels run without the GIL, so the Cmd is mostly stamped when it comes
@@ -341,8 +368,10 @@ class PlantService:
             wait = self._lockstep_wait(period)
             cmd, t_cmd = self._take_cmd(frame, clock.perf_counter() + wait)
             self._no_cmd = cmd is None
-            injected = cmd is not None and drop
-            if injected:
+            injected = cmd is not None and drop and not operator
+            if operator:  # still paced by the actor's answers, which are not applied
+                command, safe, held = self._operator_frame(frame, cmd, None if cmd is None else t_cmd - t_pub), True, HeldCommand()
+            elif injected:
                 self.counts.injected_drops += 1
                 command, safe, held = self._missed(frame, held, self._actor_alive.is_set(), "a command discarded, none to hold")
             elif cmd is not None:
@@ -364,6 +393,7 @@ class PlantService:
         next_tick = clock.perf_counter()
         while not self._done():
             frame = self.stepper.current.frame
+            operator = self.operator_safe_mode  # a request during the frame takes effect at the next one
             t_pub = self._publish_obs()
             if ahead:  # the next frame does not depend on this command: simulate it meanwhile
                 self.stepper.prefetch()
@@ -372,11 +402,13 @@ class PlantService:
             cmd, t_cmd = self._take_cmd(frame, deadline)
             if cmd is not None and t_cmd > deadline * 1e9:
                 cmd = None  # it came after the tick (the plant only looked later): missed all the same
-            injected = cmd is not None and drop
+            injected = cmd is not None and drop and not operator
             if injected:
                 self.counts.injected_drops += 1
                 cmd = None  # discarded as if it had missed the tick
-            if cmd is not None:
+            if operator:
+                command, safe, held = self._operator_frame(frame, cmd, None if cmd is None else t_cmd - t_pub), True, HeldCommand()
+            elif cmd is not None:
                 held = self._accept(frame, cmd, t_cmd - t_pub)
                 command, safe = held.command, False
             else:
@@ -418,11 +450,25 @@ class PlantService:
         """The Status counters: frames applied (the stepper's), the plant's counts (rejected commands
         as `rejected_cmds`, `rejected_cmds_<reason>`), the current frame's gauges, the latency."""
         f = self.stepper.current
-        return merged({"frames": self.stepper.n_recorded, "safe_mode_frames": self.stepper.safe_mode_frames},
+        return merged({"frames": self.stepper.n_recorded, "safe_mode_frames": self.stepper.safe_mode_frames,
+                       "operator_safe_mode": int(self.operator_safe_mode)},
                       self.counts.status(),
                       {"residual_nm": float(f.residual_nm) if f is not None else 0.0,
                        "saturated_actuators": float(f.n_saturated) if f is not None else 0.0},
-                      self.timing.recent.stats_us("latency_us"))
+                      self.timing.recent.stats_us("latency_us"),
+                      self.control.status() if self.control is not None else {})
+
+    # -- control (on Zenoh's thread: sets a flag the loop reads once per frame) ----------------------
+    def _on_control(self, req: ControlRequest) -> tuple[str, str]:
+        """Action 'safe_mode' (the only one besides 'state', which ControlServer answers)."""
+        self.operator_safe_mode = bool(req.on)
+        what = ("the internal integrator answers every frame, the actor's commands are not applied" if req.on else
+                "the actor's commands are applied again (safe mode goes on by itself without a live actor)")
+        return "next frame", f"operator safe mode {'on' if req.on else 'off'}: {what}"
+
+    def control_state(self) -> dict[str, Any]:
+        """The plant's control state: the operator's safe mode, safe mode now (any reason), frames."""
+        return {"safe_mode": self.operator_safe_mode, "safe_mode_active": self.safe_mode, "frames": self.stepper.n_recorded}
 
     def _publish_status(self, force: bool = False) -> None:
         now = self.clock.perf_counter()

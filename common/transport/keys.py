@@ -55,7 +55,7 @@ class Keys:
     """The key expressions of one loop."""
 
     __slots__ = ("loop_name", "root", "obs", "cmd", "replay", "policy", "policy_latest", "calibration",
-                 "science", "alive_all", "everything")
+                 "science", "alive_all", "console_any", "everything")
 
     def __init__(self, loop: str) -> None:
         self.loop_name = check_loop(loop)
@@ -76,6 +76,9 @@ class Keys:
         """Plant -> anyone: decimated Science frames."""
         self.alive_all = f"{r}/alive/*"
         """Every service's liveliness token."""
+        self.console_any = f"{r}/alive/console/**"
+        """Every operator console's liveliness token (`console_token`): the sessions a service takes
+        control requests from."""
         self.everything = f"{r}/**"
         """Every key of this loop."""
 
@@ -112,6 +115,16 @@ class Keys:
         """Every actor session's `policy_held` queryable."""
         return f"{self.root}/actor/policy/held/*"
 
+    def control(self, service: str) -> str:
+        """A service's control queryable: a `ControlRequest` as the query's payload, a `ControlReply`
+        back (po4ao.common.transport.control_link)."""
+        return f"{self.root}/{check_service(service)}/control"
+
+    def console_token(self, zid: str) -> str:
+        """Key of the liveliness token of one operator console, naming its Zenoh session: a service
+        obeys a `ControlRequest` only when its `session` holds one."""
+        return f"{self.root}/alive/console/{check_zid(zid)}"
+
     def alive_any(self, service: str) -> str:
         """Key expression matching a service's token with or without an instance id."""
         return f"{self.alive(service)}/**"
@@ -120,6 +133,12 @@ class Keys:
         """The session id named by a token key of `service` (None for a token without one)."""
         base = self.alive(service)
         return key[len(base) + 1:] if key.startswith(base + "/") else None
+
+    def console_zid(self, key: str) -> str | None:
+        """The session id named by a console token key (None for any other key)."""
+        base = f"{self.root}/alive/console/"
+        zid = key[len(base):] if key.startswith(base) else ""
+        return zid if zid and "/" not in zid else None
 
     def __repr__(self) -> str:
         return f"Keys({self.loop_name!r})"

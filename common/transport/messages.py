@@ -43,12 +43,17 @@ MAX_BYTES = 256 * 2**20
 """Default largest payload `decode` accepts [bytes]."""
 MAX_REPLAY_FRAMES = 100_000
 """Most frames in one ReplayChunk [frames]."""
-SERVICE_REASONS = ("publisher", "frame", "duplicate", "resend_seq", "query")
+CONTROL_REASONS = ("untrusted", "action", "value", "service")
+"""Reasons a service refuses a well-formed ControlRequest under (po4ao.common.transport.control_link):
+'untrusted' (its `session` holds no console token of the loop), 'action' (unknown, or not available in
+this service or mode), 'value' (out of range, or an unknown controller name), 'service' (addressed to
+another service)."""
+SERVICE_REASONS = ("publisher", "frame", "duplicate", "resend_seq", "query") + CONTROL_REASONS
 """Reasons a service counts a rejection under besides REASONS (which `decode` gives): 'publisher'
 (a well-formed Cmd or Obs whose `session` holds no actor or plant token of the loop), 'frame' (a Cmd
 for a frame later than the plant's current one), 'duplicate' (a ReplayChunk seq received twice),
 'resend_seq' (a resent ReplayChunk of another seq than asked for), 'query' (a replay resend query
-that is not a sequence number)."""
+that is not a sequence number), and CONTROL_REASONS."""
 ALL_REASONS = REASONS + SERVICE_REASONS
 """Every reason of a `rejected_<reason>` counter (docs/protocol.md, "Rejection reasons")."""
 
@@ -291,14 +296,82 @@ class Science(Message):
     """Long-exposure Strehl ratio since the plant's last reset [-]."""
     psf: np.ndarray = wire(Array("<f4", "n_px", "n_px"))
     """Instantaneous PSF, float32 (n_px, n_px), normalised to the diffraction-limited peak [-]."""
+    residual_nm: float = wire(Float())
+    """True residual wavefront rms over the pupil at that frame, piston removed [nm]."""
+    residual_map: np.ndarray = wire(Array("<f4", "n_pupil_px", "n_pupil_px"))
+    """True residual optical path at that frame, float32 (n_pupil_px, n_pupil_px), 0 outside the pupil [nm]."""
+    command: np.ndarray = wire(Array("<f4", "n_act"))
+    """The command the DM took at the previous step, clamped (that frame's Obs.applied_command; the frame's optics show
+    the one taken loop.delay_frames steps before), float32 (n_act,) [DM command units]."""
+    psf_long: np.ndarray = wire(Array("<f4", "n_px", "n_px"))
+    """Long exposure since the plant's last reset, float32 (n_px, n_px), normalised to the diffraction-limited peak [-]."""
 
     @classmethod
     def check(cls, v: dict, n_act: int | None) -> None:
         psf = v["psf"]
         _shape("Science.psf", psf, (psf.shape[0], psf.shape[0]), "(n_px, n_px)")
+        _shape("Science.psf_long", v["psf_long"], psf.shape, f"{psf.shape} (as psf)")
+        rmap = v["residual_map"]
+        _shape("Science.residual_map", rmap, (rmap.shape[0], rmap.shape[0]), "(n_pupil_px, n_pupil_px)")
+        if n_act is not None and v["command"].shape != (n_act,):
+            _shape("Science.command", v["command"], (n_act,))
 
 
-MESSAGES = (Obs, Cmd, ReplayChunk, PolicyWeights, ReplayHead, PolicyHeld, Status, Calibration, Science)
+@dataclass(kw_only=True, eq=False)
+class ControlRequest(Message):
+    """Console -> a service's `<service>/control` queryable (the query's payload)."""
+
+    service: str = wire(Str())
+    """The service addressed: 'plant', 'actor' or 'learner' (refused, reason 'service', by another one)."""
+    action: str = wire(Str())
+    """What to do (control_link.ACTIONS); 'state' changes nothing and answers the state."""
+    controller: str = wire(Str(), default="")
+    """Action 'controller': the controller to run (one of po4ao.actor.options.CONTROLLERS)."""
+    value: float = wire(Float(), default=0.0)
+    """Action 'gain' / 'leak': the new value [-]."""
+    on: bool = wire(Bool(), default=False)
+    """Action 'safe_mode' / 'hold': on or off."""
+
+    @classmethod
+    def check(cls, v: dict, n_act: int | None) -> None:
+        if v["service"] not in SERVICES:
+            raise MessageError(f"ControlRequest.service: {v['service']!r} is not one of {', '.join(SERVICES)}", reason="field")
+
+
+CONTROL_STATE_TYPES = (str, int, float, bool, np.bool_, np.integer, np.floating)
+"""Types of the values of ControlReply.state (numpy scalars are sent as Python ones)."""
+
+
+@dataclass(kw_only=True, eq=False)
+class ControlReply(Message):
+    """A service's answer to a ControlRequest (always sent, also on refusal)."""
+
+    service: str = wire(Str())
+    """The answering service: 'plant', 'actor' or 'learner'."""
+    action: str = wire(Str())
+    """The request's action ('' when the request could not be decoded)."""
+    accepted: bool = wire(Bool())
+    """True when the request was applied (or recorded for its effect point)."""
+    reason: str = wire(Str())
+    """'' when accepted; else the decoding's reason (REASONS) or one of CONTROL_REASONS."""
+    message: str = wire(Str())
+    """Human-readable: what was done, or why it was refused."""
+    effective: str = wire(Str())
+    """When it takes effect: 'now', 'next frame', 'episode boundary', 'after the current cycle'; '' when refused or for 'state'."""
+    state: dict = wire(Arch())
+    """The service's control state after the request: str keys, str / int / float / bool values."""
+
+    @classmethod
+    def check(cls, v: dict, n_act: int | None) -> None:
+        if v["service"] not in SERVICES:
+            raise MessageError(f"ControlReply.service: {v['service']!r} is not one of {', '.join(SERVICES)}", reason="field")
+        for k, x in v["state"].items():
+            if not isinstance(x, CONTROL_STATE_TYPES):
+                raise MessageError(f"ControlReply.state[{k!r}]: {type_name(x)} is not a str, int, float or bool", reason="type")
+
+
+MESSAGES = (Obs, Cmd, ReplayChunk, PolicyWeights, ReplayHead, PolicyHeld, Status, Calibration, Science, ControlRequest,
+            ControlReply)
 """Every message class, in the order of docs/protocol.md."""
 
 

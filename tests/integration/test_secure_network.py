@@ -7,16 +7,20 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
+import time
 from pathlib import Path
+from typing import Callable
 
 import pytest
 
-from po4ao.common.transport.bus import Bus, free_port
 from po4ao.common.config import BusConfig
+from po4ao.common.transport.bus import Bus, free_port
+from po4ao.common.transport.control_link import ControlClient, ControlServer
 from po4ao.common.transport.keys import Keys
+from po4ao.common.transport.messages import ControlReply, ControlRequest, decode, encode
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "operations.md"
-HOSTS = ("actor.papyrus.ohp", "rtc.papyrus.ohp", "learner.papyrus.ohp", "viewer.papyrus.ohp")
+HOSTS = ("actor.papyrus.ohp", "rtc.papyrus.ohp", "learner.papyrus.ohp", "viewer.papyrus.ohp", "console.papyrus.ohp")
 
 
 def _certificates(d: Path) -> None:
@@ -33,8 +37,19 @@ def _certificates(d: Path) -> None:
             "-out", f"{name}.crt", "-days", "2", "-extfile", "san.ext")
 
 
+def _until(cond: Callable[[], object], timeout_s: float = 10.0) -> object:
+    """`cond()`'s first truthy value, polled until `timeout_s` [s] (None if it never comes)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if out := cond():
+            return out
+        if time.monotonic() >= deadline:
+            return None
+        time.sleep(0.02)  # polling a condition with a deadline, not waiting for a state blindly
+
+
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command to make test certificates")
-def test_the_documented_router_config_lets_only_the_actor_host_command_the_dm(tmp_path):
+def test_the_documented_router_config_lets_each_host_do_only_its_own_job(tmp_path):
     _certificates(tmp_path)
     port = free_port()
     block = re.search(r"```json5\n(.*?)```", DOC.read_text(), re.S)
@@ -51,20 +66,37 @@ def test_the_documented_router_config_lets_only_the_actor_host_command_the_dm(tm
 
     k = Keys("papyrus")
     with Bus(BusConfig(loop="papyrus", mode="router", zenoh_config=str(router_cfg)), role="client"), \
-            client("rtc.papyrus.ohp") as plant, client("actor.papyrus.ohp") as actor, client("viewer.papyrus.ohp") as viewer:
+            client("rtc.papyrus.ohp") as plant, client("actor.papyrus.ohp") as actor, \
+            client("viewer.papyrus.ohp") as viewer, client("console.papyrus.ohp") as console, \
+            client("learner.papyrus.ohp") as learner:
+        # the plant host: a real ControlServer (the handler only records) and the calibration
+        handled: list[ControlRequest] = []
+        server = ControlServer(plant, k, "plant", lambda req: (handled.append(req), "next frame")[1],
+                               lambda: {"safe_mode": any(r.on for r in handled), "frames": 0}).start()
+        plant.queryable(k.calibration, lambda _payload: b"calibration from the plant host")
         cmds = plant.subscribe(k.cmd, kind="fifo")
+        # the viewer host declares a console token, the learner host queryables on the plant's keys:
+        # neither may (a host's own queryables would answer its own queries locally, hence two hosts)
+        viewer_console = ControlClient(viewer, k).start()
+        impostor_calls: list[bytes | None] = []
+        learner.queryable(k.calibration, lambda _payload: b"calibration from the learner host")
+        learner.queryable(k.control("plant"), lambda payload: impostor_calls.append(payload))
         obs_at_actor = actor.subscribe(k.obs, kind="fifo")
         obs_at_viewer = viewer.subscribe(k.obs, kind="fifo")
-        # Routes before the puts. Each reader declares a token after its subscription: a session
-        # that sees the token knows the router had the subscription first (a session's declarations
-        # arrive in order). The plant must reach both obs readers, the viewer the actor's.
-        actor.liveliness_token("po4ao/papyrus/alive/test/actor")
-        viewer.liveliness_token("po4ao/papyrus/alive/test/viewer")
-        for session, reader in ((plant, "actor"), (plant, "viewer"), (viewer, "actor")):
-            assert session.wait_alive(f"po4ao/papyrus/alive/test/{reader}", timeout_s=10)
+        # Routes before the puts. A host's declarations reach the router and go on from it in order, so
+        # once a later "marker" subscription of a host is matched elsewhere, its earlier declarations
+        # (allowed or dropped) have been through the router. The markers are keys nobody else
+        # subscribes to (a viewer may declare no token, so markers are subscriptions).
+        actor.subscribe(k.status("plant"), kind="fifo")
+        viewer.subscribe(k.science, kind="fifo")
+        learner.subscribe(k.status("actor"), kind="fifo")
+        markers = {"actor's marker at the plant": plant.publisher(k.status("plant"), kind="reliable"),
+                   "actor's marker at the viewer": viewer.publisher(k.status("plant"), kind="reliable"),
+                   "viewer's marker at the plant": plant.publisher(k.science, kind="reliable"),
+                   "learner's marker at the plant": plant.publisher(k.status("actor"), kind="reliable")}
         pubs = {"actor cmd": actor.publisher(k.cmd, kind="reliable"), "viewer cmd": viewer.publisher(k.cmd, kind="reliable"),
                 "plant obs": plant.publisher(k.obs, kind="reliable"), "viewer obs": viewer.publisher(k.obs, kind="reliable")}
-        for name, pub in pubs.items():
+        for name, pub in {**markers, **pubs}.items():
             assert pub.wait_matched(timeout_s=10), name
         pubs["actor cmd"].put(b"cmd from the actor host")
         pubs["viewer cmd"].put(b"cmd from the viewer host")
@@ -84,3 +116,34 @@ def test_the_documented_router_config_lets_only_the_actor_host_command_the_dm(tm
         assert received(obs_at_actor, 1) == [b"obs from the plant host"]
         # (a session's own publication reaches its own subscriber locally, without the router)
         assert sorted(received(obs_at_viewer, 2)) == [b"obs from the plant host", b"obs from the viewer host"]
+
+        # queries of the loop's state go through, answered by the plant's host only (the learner's
+        # queryable on the same key was dropped: its marker shows the router had it first)
+        for host in (actor, viewer):
+            assert _until(lambda: host.get(k.calibration, timeout_s=2)) == [b"calibration from the plant host"]
+
+        # the console's host controls the plant: its token is trusted, its request obeyed
+        operator = ControlClient(console, k).start()
+        assert _until(lambda: console.zid in server.trusted), "the plant never saw the console's token"
+        reply = operator.request("plant", "safe_mode", on=True, timeout_s=5)
+        assert reply is not None and reply.accepted, reply
+        assert (reply.reason, reply.effective, reply.state["safe_mode"]) == ("", "next frame", True)
+        assert [(r.session, r.action, r.on) for r in handled] == [(console.zid, "safe_mode", True)]
+
+        # the viewer's host does not: its token never reached the plant, and its requests never reach
+        # the plant's server, not with its own session, not naming the console's, not through wildcards
+        # (the viewer knows the routes: it got the calibration above, declared after the control queryable)
+        assert server.trusted == {console.zid}
+        assert viewer_console.request("plant", "safe_mode", on=False, timeout_s=1) is None
+        spoofed = encode(ControlRequest(loop="papyrus", session=console.zid, seq=7, service="plant", action="safe_mode", on=False))
+        for key in (k.control("plant"), "po4ao/papyrus/**", "po4ao/papyrus/plant/*", "po4ao/papyrus/*/control"):
+            assert viewer.get(key, payload=spoofed, timeout_s=1) == [], key
+        assert [r.session for r in handled] == [console.zid]
+        counters = server.status()
+        assert (counters["control_requests"], counters["control_accepted"], counters["rejected_control"]) == (1, 1, 0)
+
+        # the console's requests reached only the plant's server: the learner's queryable on plant/control was dropped
+        assert [decode(raw, ControlReply, loop="papyrus").session for raw in console.get(k.control("plant"), timeout_s=2,
+                payload=encode(ControlRequest(loop="papyrus", session=console.zid, seq=8, service="plant", action="state")))] \
+            == [plant.zid]
+        assert impostor_calls == []

@@ -13,7 +13,8 @@ import pytest
 from po4ao.common.transport import messages as M
 from po4ao.common.geometry import DMGeometry
 from po4ao.common.transport.messages import (
-    REASONS, Calibration, Cmd, MessageError, Obs, PolicyWeights, ReplayChunk, Science, Status, decode, encode,
+    REASONS, Calibration, Cmd, ControlReply, ControlRequest, MessageError, Obs, PolicyWeights, ReplayChunk, Science, Status,
+    decode, encode,
 )
 
 LOOP = "papyrus"
@@ -52,11 +53,17 @@ def sample(cls: type, seed: int = 0) -> M.Message:
                            command_matrix=f32(rng, N_ACT, 1800), loop_hz=500.0, delay_frames=2,
                            config_toml='name = "nominal"\n[loop]\nloop_hz = 500.0\n')
     if cls is Science:
-        return Science(**env, frame=1230, strehl=0.42, strehl_long=0.38, psf=np.abs(f32(rng, 64, 64)))
+        return Science(**env, frame=1230, strehl=0.42, strehl_long=0.38, psf=np.abs(f32(rng, 64, 64)), residual_nm=61.5,
+                       residual_map=f32(rng, 60, 60), command=f32(rng, N_ACT) * 0.1, psf_long=np.abs(f32(rng, 64, 64)))
+    if cls is ControlRequest:
+        return ControlRequest(**env, service="actor", action="gain", value=0.35)
+    if cls is ControlReply:
+        return ControlReply(**env, service="actor", action="gain", accepted=True, reason="", message="gain 0.35: accepted",
+                            effective="episode boundary", state={"controller": "integrator", "gain": 0.35, "hold": False, "episode": 3})
     raise AssertionError(cls)
 
 
-ALL = [Obs, Cmd, ReplayChunk, PolicyWeights, Status, Calibration, Science]
+ALL = [Obs, Cmd, ReplayChunk, PolicyWeights, Status, Calibration, Science, ControlRequest, ControlReply]
 
 
 def fields_of(msg: M.Message) -> dict:
@@ -455,6 +462,12 @@ def test_corrupted_payloads_never_escape_message_error():
     (ReplayChunk, {"flags": np.full(50, 5, np.uint8)}, "field", "ReplayChunk.flags: 5 is not a flag"),
     (ReplayChunk, {"flags": np.zeros(49, np.uint8)}, "shape", "ReplayChunk.flags"),
     (Calibration, {"mask": GEOM.mask.astype(np.uint8)}, "dtype", "Calibration.mask"),
+    (Science, {"psf_long": np.zeros((32, 32), np.float32)}, "shape", "Science.psf_long"),
+    (Science, {"residual_map": np.zeros((60, 59), np.float32)}, "shape", "Science.residual_map"),
+    (ControlRequest, {"service": "console"}, "field", "ControlRequest.service: 'console' is not one of plant, actor, learner"),
+    (ControlRequest, {"value": float("nan")}, "nonfinite", "ControlRequest.value"),
+    (ControlRequest, {"on": 1}, "type", "ControlRequest.on: expected bool, got int"),
+    (ControlReply, {"state": {"gain": [0.1]}}, "type", "ControlReply.state['gain']: list is not"),
 ])
 def test_encode_rejects(cls, change, reason, words):
     msg = sample(cls)
