@@ -175,7 +175,8 @@ def _markdown(s: dict[str, Any], first: Telemetry, meta: Mapping[str, Any], capt
         lines.append(f"Best integrator of the gain scan: `{s['best_integrator']}` "
                      f"({_fmt(per[s['best_integrator']]['residual_nm_rms'], '.1f')} nm rms); {candidate} closes "
                      f"{_fmt(s['gap_closed_vs_best'], '.1f', 100)} % of its gap to the oracle.")
-    lines += ["", "What drove the DM over the whole run (the plant's telemetry: the actor's command for the frame, "
+    lines += ["", "What drove the DM over the whole run (the plant's telemetry: answered, the controller's command "
+              "for the frame, the actor's or, in an in-plant run, the plant's own integrator's; "
               "an earlier one held after a missed tick or a dropped command, the plant's integrator in safe mode; "
               "dropped: ticks a live actor missed and commands fault injection discarded, injected: those "
               "discarded) and the training windows the learner rejected (a frame in it held, safe, missing, or "

@@ -179,25 +179,32 @@ def controller_metrics(t: Telemetry) -> dict[str, Any]:
 
 
 def frame_accounting(t: Telemetry) -> dict[str, int | None]:
-    """What drove the DM, frames over the whole run: answered_frames (the actor's command for that
-    frame), held_frames (an earlier one held), safe_mode_frames, dropped_frames (realtime ticks a live
-    actor missed and injected drops: the plant's count), injected_drops (commands fault injection
-    discarded). From the per-frame telemetry where it has `command_source` / `injected_drop`, else
-    from the plant's summary; None where neither says."""
+    """What drove the DM, frames over the whole run: answered_frames (the controller's command for
+    that frame: the actor's, or in a standalone (in-plant) run the plant's own integrator's),
+    held_frames (an earlier one held), safe_mode_frames, dropped_frames (realtime ticks a live
+    actor missed and injected drops: the plant's count; 0 in a standalone run, which has no actor
+    to miss a frame), injected_drops (commands fault injection discarded). From the per-frame
+    telemetry where it has `command_source` / `injected_drop`, else from the plant's summary; None
+    where neither says."""
     s, summary = t.series, t.plant_summary
 
     def known(key: str) -> int | None:
         return int(summary[key]) if key in summary else None
 
+    dropped = known("dropped_frames")
     if "command_source" in s:
         src = np.asarray(s["command_source"])
-        answered = int(np.sum(src == APPLIED_SOURCES.index("actor")))
+        # the plant's integrator outside safe mode: a standalone run, where it is the controller
+        own = (src == APPLIED_SOURCES.index("safe")) & (np.asarray(s["safe_mode"]) == 0)
+        answered = int(np.sum(src == APPLIED_SOURCES.index("actor")) + np.sum(own))
         held = int(np.sum(src == APPLIED_SOURCES.index("held")))
+        if dropped is None and len(src) and own.all():
+            dropped = 0
     else:
         answered, held = known("cmd_frames"), known("held_frames")
     injected = int(np.sum(s["injected_drop"] != 0)) if "injected_drop" in s else known("injected_drops")
     return {"answered_frames": answered, "held_frames": held, "safe_mode_frames": int(np.sum(s["safe_mode"] != 0)),
-            "dropped_frames": known("dropped_frames"), "injected_drops": injected}
+            "dropped_frames": dropped, "injected_drops": injected}
 
 
 def modal_psd(modes_nm: np.ndarray, fs: float, modes: tuple[int, ...] | None = None,

@@ -70,6 +70,8 @@ class BenchOptions:
     """Where PO4AO's learner trains: auto (CUDA if present), cpu or cuda."""
     start_timeout_s: float = 180.0
     """Longest wait for the services' liveliness tokens [s]."""
+    in_plant: bool = True
+    """Integrator phases run as the plant's own integrator, no actor, no bus (the same residual sequence, ~2.5x the frames/s); --no-in-plant: over the bus."""
 
     def check(self) -> None:
         """Raise ValueError for values the bench cannot run with."""
@@ -91,7 +93,7 @@ def run_options(opts: BenchOptions) -> RunOptions:
     actor = ([INTEGRATOR] if wanted & {INTEGRATOR, BEST_GAIN} else []) + [c for c in ROWS if c in wanted and c not in (INTEGRATOR, BEST_GAIN)]
     return RunOptions(train_episodes=opts.train_episodes, eval_episodes=opts.eval_episodes, reference_gain=opts.reference_gain,
                       gain_scan=list(opts.gain_scan) if BEST_GAIN in wanted else [], controllers=actor, paced=opts.paced,
-                      learner_device=opts.learner_device, start_timeout_s=opts.start_timeout_s)
+                      learner_device=opts.learner_device, start_timeout_s=opts.start_timeout_s, in_plant=opts.in_plant)
 
 
 @dataclass
@@ -131,19 +133,30 @@ class Resume:
     reason: str = ""
 
 
-def config_differences(a: str, b: str) -> list[str]:
-    """The dotted keys whose values differ between two config TOML texts (present in one only included)."""
+def _flat_toml(text: str) -> dict[str, Any]:
+    """A config TOML text as {dotted key: value} (raises tomllib.TOMLDecodeError)."""
     def flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
         out: dict[str, Any] = {}
         for k, v in d.items():
             out |= flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v}
         return out
 
+    return flat(tomllib.loads(text))
+
+
+def config_differences(a: str, b: str, *, new_defaults: bool = False) -> list[str]:
+    """The dotted keys whose values differ between two config TOML texts (present in one only
+    included). new_defaults: leave out the keys only `b` has that hold their default value there (an
+    option a later po4ao added, off by default: the run of `a` ran as if it had it)."""
     try:
-        fa, fb = flat(tomllib.loads(a)), flat(tomllib.loads(b))
+        fa, fb = _flat_toml(a), _flat_toml(b)
     except tomllib.TOMLDecodeError:
-        return []
-    return sorted(k for k in fa.keys() | fb.keys() if fa.get(k, ...) != fb.get(k, ...))
+        return ["its text (not TOML)"]
+    keys = {k for k in fa.keys() | fb.keys() if fa.get(k, ...) != fb.get(k, ...)}
+    if new_defaults:
+        default = _flat_toml(config_mod.to_toml(config_mod.Config()))
+        keys = {k for k in keys if k in fa or k not in default or fb[k] != default[k]}
+    return sorted(keys)
 
 
 RESUME_OPTIONS = ("reference_gain", "paced", "learner_device")
@@ -171,10 +184,9 @@ def resume_state(run_dir: Path, config_toml: str, planned: Sequence[Phase], fram
         written = (run_dir / "config.toml").read_text()
     except (OSError, ValueError) as exc:
         return Resume("new", reason=f"unreadable run record ({exc})")
-    if written != config_toml:
-        keys = config_differences(written, config_toml)
+    if written != config_toml and (keys := config_differences(written, config_toml, new_defaults=True)):
         return Resume("conflict", reason=f"{run_dir / 'config.toml'} is not this bench's config for it "
-                      f"(differs in {', '.join(keys[:6]) + (' ...' if len(keys) > 6 else '') or 'its text'}: "
+                      f"(differs in {', '.join(keys[:6]) + (' ...' if len(keys) > 6 else '')}: "
                       "another --set, or a po4ao version with other config keys)")
     if (record.get("frames"), record.get("eval_from")) != (frames, eval_from):
         return Resume("conflict", reason=f"{record_path}: {record.get('frames')} frames, evaluation from "

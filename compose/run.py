@@ -6,16 +6,23 @@ the same frames. The integrator runs at `reference_gain` (and, with --gain-scan,
 PO4AO runs its warm-up, pre-training and training, then the evaluation frames with the policy still
 adapting; any other actor controller (--controllers: modal-gains, predictive) runs as the integrator
 does, its own tuning inside its frames. Every controller is judged on the same evaluation window: the
-last `eval_frames` frames.
+last `eval_frames` frames. The integrator phases run by default inside the plant's process
+(--in-plant: one `po4ao-plant --standalone` child on its internal integrator, the same law, config
+and files, the same residual sequence bit for bit, no actor and no bus: ~2.5x the frames/s;
+`po4ao.compose.in_plant`); --no-in-plant runs them over the bus like the others.
 
 The run folder:
     config.toml            the effective config every service ran
-    run.json               the protocol: frames, window, loop, children's command lines and exits
+    run.json               the protocol: frames, window, loop, children's command lines and exits; per
+                           phase in_plant, wall_s (its frames [s]: from every service alive, in the
+                           plant from its start) and total_s (first child's start to exit [s])
     telemetry/<label>.h5   per controller: observations, commands, residuals, modes, PSFs (HDF5)
-    services/*.json        each service's own summary (counters, latencies, the learning history)
+    services/*.json        each service's own summary (counters, latencies, the learning history;
+                           an in-plant phase has its plant's only)
     logs/*.log             each service's log
     summary.json, report.md, figures/*.png   the comparison (po4ao.analysis.report)
-    recording.rrd          every service's rerun recording, merged (--rerun save, the default)
+    recording.rrd          every service's rerun recording, merged (--rerun save, the default; the
+                           in-plant phases are not in it)
 
 Any child dying makes the run stop everything and exit 1, naming the child and quoting its log;
 Ctrl-C (or SIGTERM) stops everything cleanly and exits 130.
@@ -45,7 +52,8 @@ from po4ao.learner.options import LearnerOptions
 from po4ao.plant.options import PlantOptions
 
 from .children import ChildFailed, Children, describe_exit
-from .launch import Watch, core_plan, new_loop_name, plant_endpoint, start_services
+from .in_plant import LogProgress, can_run_in_plant
+from .launch import Watch, core_plan, new_loop_name, plant_endpoint, service_argv, start_services
 
 log = logging.getLogger("po4ao.compose")
 
@@ -81,6 +89,8 @@ class RunOptions:
     """Extra Zenoh endpoints every service connects to (e.g. a router shared with a viewer)."""
     start_timeout_s: float = 180.0
     """Longest wait for the services' liveliness tokens [s]."""
+    in_plant: bool = True
+    """Integrator phases run as the plant's own integrator, no actor, no bus (the same residual sequence, ~2.5x the frames/s; lockstep, no fault injection); --no-in-plant: over the bus."""
 
 
 DEFAULT_SCAN = [0.2, 0.3, 0.5, 0.6, 0.7, 0.8]
@@ -177,20 +187,31 @@ class Experiment:
                      *svc.glob(f".learner-{label}.ckpt.*.tmp"), self.telemetry_path(label)):
             path.unlink(missing_ok=True)
 
+    def in_plant(self, ph: Phase) -> bool:
+        """Whether phase `ph` runs inside the plant's process (--in-plant, and the standalone plant
+        reproduces its bus run: `can_run_in_plant`)."""
+        return self.opts.in_plant and can_run_in_plant(self.cfg, ph.controller)
+
+    def _sets(self, ph: Phase) -> list[str]:
+        """The phase's --set overrides: its gain, and the pacing. PO4AO's loop is paced to loop_hz: the
+        learner then gets the training time per frame it would have on sky. The linear controllers
+        have no learner (their tuning is in the actor's step) and run as fast as lockstep goes."""
+        return [f"control.gain={ph.gain}", f"plant.paced={'true' if ph.learns and self.opts.paced else 'false'}"]
+
     def run_phase(self, ph: Phase) -> dict[str, Any]:
         """Run one controller as fresh processes (the phase's files of an earlier run deleted first:
         done here, where the files are named, so that `po4ao run` into a used folder and a resumed
-        bench both get it)."""
+        bench both get it); an integrator phase in the plant's process when `in_plant` says so."""
         self.clear_phase(ph.label)
+        if self.in_plant(ph):
+            return self._run_in_plant(ph)
         out, loop = self.out, self.loop
         ep = plant_endpoint()
         connect = [ep, *self.opts.connect]
-        # PO4AO's loop is paced to loop_hz: the learner then gets the training time per frame it would
-        # have on sky. The linear controllers have no learner (their tuning is in the actor's step)
-        # and run as fast as lockstep goes.
-        sets = [f"control.gain={ph.gain}", f"plant.paced={'true' if ph.learns and self.opts.paced else 'false'}"]
-        rec: dict[str, Any] = {"controller": ph.controller, "gain": ph.gain, "endpoint": ep, "children": {}}
+        sets = self._sets(ph)
+        rec: dict[str, Any] = {"controller": ph.controller, "gain": ph.gain, "in_plant": False, "endpoint": ep, "children": {}}
         self.record["phases"][ph.label] = rec
+        started = time.monotonic()
         with Children() as children, Watch(loop, connect) as watch:
             svc = out / "services"
             wanted = start_services(
@@ -218,15 +239,61 @@ class Experiment:
             if self.stop.is_set():
                 return rec
             rec["exits"] = {"plant": plant.wait(5)} | children.stop_all()
-            for name, code in rec["exits"].items():
-                if code != 0:
-                    raise RuntimeError(f"{ph.label}: {name} {describe_exit(code)} when asked to stop; see {out / 'logs'}")
+            rec["total_s"] = time.monotonic() - started
+            self._check_exits(ph, rec)
         self._write_record()
         return rec
 
-    def _follow(self, ph: Phase, plant, children: Children, watch: Watch) -> None:
-        """Until the plant has run its frames: a progress bar from the services' status messages."""
+    def _run_in_plant(self, ph: Phase) -> dict[str, Any]:
+        """Phase `ph` (an integrator) as one `po4ao-plant --standalone` child: the bus phase's config,
+        overrides, frames, statistics window, telemetry and summary files, on the plant's core; its
+        progress from the progress lines of its log (it has no bus)."""
+        svc, log_path = self.out / "services", self.out / "logs" / f"plant-{ph.label}.log"
+        opts = PlantOptions(standalone=True, frames=self.frames, stats_from=self.eval_from, progress=False,
+                            telemetry=self.telemetry_path(ph.label), summary_json=svc / f"plant-{ph.label}.json")
+        argv = service_argv("plant", self.out / "config.toml", self.loop, None, [], opts, self._sets(ph))
+        rec: dict[str, Any] = {"controller": ph.controller, "gain": ph.gain, "in_plant": True, "children": {}}
+        self.record["phases"][ph.label] = rec
+        started = time.monotonic()
+        with Children() as children:
+            plant = children.start("plant", argv, log_path, cpu=self.cores["plant"])
+            rec["children"] = {"plant": {"pid": plant.pid, "argv": plant.argv}}
+            self._write_record()
+            log.info("%s: in the plant's process (its own integrator, no actor, no bus)", ph.label)
+            progress = LogProgress(log_path)
+
+            def text(frames: int) -> str:
+                parts = ["evaluation"] if frames >= self.eval_from else []
+                return ", ".join([*parts, "in-plant", f"{progress.residual_nm:.0f} nm"])
+
+            t0 = time.monotonic()
+            self._follow(ph, plant, children, None, progress.poll, text)
+            rec["wall_s"] = time.monotonic() - t0
+            if self.stop.is_set():
+                return rec
+            rec["exits"] = {"plant": plant.wait(5)} | children.stop_all()
+            rec["total_s"] = time.monotonic() - started
+            self._check_exits(ph, rec)
+        self._write_record()
+        return rec
+
+    def _check_exits(self, ph: Phase, rec: dict[str, Any]) -> None:
+        """Raise RuntimeError for a child of the phase that did not exit cleanly."""
+        for name, code in rec["exits"].items():
+            if code != 0:
+                raise RuntimeError(f"{ph.label}: {name} {describe_exit(code)} when asked to stop; see {self.out / 'logs'}")
+
+    def _follow(self, ph: Phase, plant, children: Children, watch: Watch | None,
+                frames_now: Callable[[], int] | None = None, text_of: Callable[[int], str] | None = None) -> None:
+        """Until the plant has run its frames: a progress bar from `frames_now()`, the frames the plant
+        has run (default: its status messages on `watch`; an in-plant phase: its log), and
+        `text_of(frames)` (default: the services' states on `watch`)."""
         from tqdm import tqdm
+
+        if frames_now is None:
+            frames_now = lambda: int(watch.counter("plant", "frames"))  # noqa: E731
+        if text_of is None:
+            text_of = lambda frames: self._phase_text(ph, watch, frames)  # noqa: E731
 
         with tqdm(total=self.frames, desc=ph.label, unit="frame", disable=not self.progress, mininterval=0.5,
                   dynamic_ncols=True) as bar:
@@ -235,8 +302,8 @@ class Experiment:
                 if self.stop.wait(0.25):
                     return
                 children.check(f"during the {ph.label} run", allow=(plant,))
-                frames = min(int(watch.counter("plant", "frames")), self.frames)
-                text = self._phase_text(ph, watch, frames)
+                frames = min(frames_now(), self.frames)
+                text = text_of(frames)
                 done = self._advance(bar, ph, done, frames, text)
                 bar.set_postfix_str(text, refresh=False)
             children.check(f"during the {ph.label} run", allow=(plant,))
@@ -273,7 +340,11 @@ class Experiment:
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "config.toml").write_text(config_mod.to_toml(self.cfg))
         self._write_record()
-        self.fleet = Fleet(self.rerun, [ph.label for ph in phases(self.opts)])
+        # an in-plant phase sends nothing to rerun (the standalone plant has no recorder)
+        over_bus = [ph.label for ph in phases(self.opts) if not self.in_plant(ph)]
+        if self.rerun.mode != "off" and len(over_bus) < len(phases(self.opts)):
+            log.info("rerun: the in-plant integrator phases are not recorded (--no-in-plant to have them)")
+        self.fleet = Fleet(self.rerun, over_bus)
         try:
             for ph in phases(self.opts):
                 if ph.label in self.keep:
@@ -314,6 +385,9 @@ class Experiment:
         history = learners.get(PO4AO, {}).get("history")
         meta = {k: self.record[k] for k in ("scenario", "loop", "frames", "eval_from", "eval_frames", "episode_frames", "warmup_episodes")}
         meta["command"] = " ".join(self.record["command"] or [])
+        in_plant = [label for label, rec in self.record["phases"].items() if rec.get("in_plant")]
+        if in_plant:  # the plant's own integrator, no actor or bus: no latency to report for them
+            meta["in_plant"] = ", ".join(in_plant)
         if "recording" in self.record:
             meta["recording"] = self.record["recording"]
         summary = write_report(self.out, telemetry, learner_history=history, meta=meta, learner_summaries=learners)

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from po4ao.common import config as config_mod
-from po4ao.common.control.integrator import Integrator
+from po4ao.common.control.integrator import Integrator, integrator_step
 from po4ao.common.telemetry import TelemetryWriter
 from po4ao.common.transport.messages import APPLIED_SOURCES
 
@@ -274,6 +274,26 @@ class SystemStepper:
         return out
 
 
+def wire_integrator_command(stepper: SystemStepper) -> np.ndarray:
+    """The leaky integrator's answer v_t to the stepper's current frame, rounded as over the bus: from
+    o_t and the DM's last command v_(t-1) as float32 (what an Obs carries), v_t back as float32 (what
+    a Cmd carries) [DM command units]. The float64 loop would differ by float32 rounding (~1e-7), and
+    the detector's noise draws, whose count depends on the signal (the Poisson / Gamma branch per
+    pixel), would then fall out of step with the bus run's after a few hundred frames: the same
+    statistics, not the same frames."""
+    integ = stepper.integrator
+    obs = stepper.current.obs.astype(np.float32).astype(np.float64)
+    v = integrator_step(stepper.applied_command.astype(np.float64), obs, integ.gain, integ.leak)
+    return v.astype(np.float32).astype(np.float64)
+
+
+PROGRESS_LOG_S = 1.0
+"""Period of the standalone run's progress log line without a progress bar [s]."""
+PROGRESS_LINE = "closed loop: %d of %d frames, %.0f frames/s, residual %.0f nm"
+"""That line (frames done, frames, rate, the last frame's residual): what a supervisor reads from the
+log of a standalone plant child, which has no bus to report on."""
+
+
 def run_standalone(
     cfg: config_mod.Config,
     frames: int,
@@ -284,20 +304,38 @@ def run_standalone(
     system: Any = None,
 ) -> dict[str, Any]:
     """Closed loop on the plant's internal integrator, no bus: `frames` frames from reset (or until `stop`),
-    on `system` (default: `AOSystem(cfg)`)."""
+    on `system` (default: `AOSystem(cfg)`). `progress`: a progress bar; without it, a PROGRESS_LINE
+    log record every PROGRESS_LOG_S and one at the end.
+
+    Every command is the internal integrator's answer to its own frame (`wire_integrator_command`:
+    bit-identical to `po4ao-actor --controller integrator` on a lockstep plant), recorded as source
+    'safe' (the plant's integrator) with safe_mode 0: here it is the run's controller, not a
+    fallback (`po4ao.analysis.telemetry_metrics.frame_accounting` counts such frames as answered)."""
     from tqdm import tqdm
 
     stepper = SystemStepper(system if system is not None else AOSystem(cfg), frames=frames, telemetry=telemetry,
                             stats_from=stats_from)
     stepper.reset()
+    t0 = last_line = time.perf_counter()
+
+    def line() -> None:
+        now = time.perf_counter()
+        log.info(PROGRESS_LINE, stepper.n_recorded, frames, stepper.n_recorded / max(now - t0, 1e-9),
+                 stepper.last_figures.get("residual_nm", float("nan")))
+
     with tqdm(total=frames, desc=f"{cfg.name} closed loop", unit="frame", disable=not progress, mininterval=0.5) as bar:
         for i in range(frames):
             if stop is not None and stop.is_set():
                 log.warning("interrupted after %d frames", i)
                 break
-            stepper.advance(stepper.internal_command(), source="safe")
+            stepper.advance(wire_integrator_command(stepper), source="safe")
             if i % 256 == 255:
                 bar.update(256)
                 bar.set_postfix(residual_nm=f"{stepper.current.residual_nm:.0f}", refresh=False)
+                if not progress and time.perf_counter() - last_line >= PROGRESS_LOG_S:
+                    line()
+                    last_line = time.perf_counter()
         bar.update(stepper.n_recorded - bar.n)
+    if not progress:
+        line()
     return stepper.finish()

@@ -68,7 +68,7 @@ def test_bench_on_tiny_interrupts_resumes_and_fills_the_table(tmp_path):
             children = json.loads((run_dir / "run.json").read_text())["phases"]["integrator"]["children"]
         except (OSError, ValueError, KeyError):
             return None
-        return children if len(children) == 2 else None
+        return children or None  # the integrator runs in the plant's process (--in-plant): its one child
 
     children = wait_for(integrator_children, proc, 180)
     assert children is not None, finish(proc, 5)

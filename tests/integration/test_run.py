@@ -74,10 +74,12 @@ def test_po4ao_run_writes_the_run_folder_and_its_numbers_are_the_telemetry(tmp_p
     assert f"report: {out / 'report.md'}" in stdout
 
     labels = ("integrator", "integrator-g0.60", "po4ao")
+    over_bus = ("po4ao",)  # the integrators ran in the plant's process (--in-plant, the default): no actor
     expected = ["config.toml", "run.json", "summary.json", "report.md"]
     expected += [f"telemetry/{lb}.h5" for lb in labels]
-    expected += [f"services/{s}-{lb}.json" for lb in labels for s in ("plant", "actor")] + ["services/learner-po4ao.json"]
-    expected += [f"logs/{s}-{lb}.log" for lb in labels for s in ("plant", "actor")] + ["logs/learner-po4ao.log"]
+    expected += [f"services/plant-{lb}.json" for lb in labels] + [f"logs/plant-{lb}.log" for lb in labels]
+    expected += [f"services/actor-{lb}.json" for lb in over_bus] + ["services/learner-po4ao.json"]
+    expected += [f"logs/actor-{lb}.log" for lb in over_bus] + ["logs/learner-po4ao.log"]
     for name in expected:
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     report = (out / "report.md").read_text()
@@ -94,6 +96,10 @@ def test_po4ao_run_writes_the_run_folder_and_its_numbers_are_the_telemetry(tmp_p
         for key in ("strehl_1450", "peak_intensity", "residual_nm_rms"):
             assert c[key] == pytest.approx(r[key], rel=1e-6), (lb, key)
         np.testing.assert_allclose(c["modal_variance"], r["modal_variance"], rtol=1e-6)
+        assert c["answered_frames"] == FRAMES and c["dropped_frames"] == 0, lb
+        if lb not in over_bus:  # no bus, no latency
+            assert "latency_us_p50" not in c and not (out / "services" / f"actor-{lb}.json").exists(), lb
+            continue
         for key in ("latency_us_p50", "latency_us_p99", "dropped_frames", "window_latency_us_p99"):
             assert key in c, (lb, key)
         # the timing window is the evaluation window: every frame of it answered in lockstep
@@ -104,6 +110,7 @@ def test_po4ao_run_writes_the_run_folder_and_its_numbers_are_the_telemetry(tmp_p
     assert summary["oracle_nm_rms"] == pytest.approx(got["integrator"]["oracle_nm_rms"], rel=1e-6)
     run = json.loads((out / "run.json").read_text())
     assert run["phases"]["integrator"]["gain"] == 0.4 and run["phases"]["integrator-g0.60"]["gain"] == 0.6
+    assert [lb for lb in labels if run["phases"][lb]["in_plant"]] == ["integrator", "integrator-g0.60"]
     for lb in labels:
         assert got[lb]["config"].plant.seed == got["integrator"]["config"].plant.seed
     # the comparisons, from the recomputed numbers
@@ -117,14 +124,15 @@ def test_po4ao_run_writes_the_run_folder_and_its_numbers_are_the_telemetry(tmp_p
     learner = json.loads((out / "services" / "learner-po4ao.json").read_text())
     assert learner["history"] and learner["seq_gaps"] == 0
 
-    # the rerun recording: all three services of every phase in one recording, every entity with
-    # one row per frame (per image period, per training cycle)
+    # the rerun recording: all three services of every phase over the bus in one recording, every
+    # entity with one row per frame (per image period, per training cycle); the in-plant phases send none
     from rerun.chunk import RrdReader
 
     recordings = RrdReader(str(out / "recording.rrd")).recordings()
     assert [r.recording_id for r in recordings] == [run["loop"]]
     rows = entity_rows(out / "recording.rrd")
-    for lb in labels:
+    assert not any(e.startswith("/integrator") for e in rows)
+    for lb in over_bus:
         for name in RERUN_COLUMNS:
             assert rows[f"/{lb}/plant/{name}"] == FRAMES, (lb, name)
         for name in ("residual_map", "dm_command", "wfs"):

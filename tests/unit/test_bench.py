@@ -282,6 +282,24 @@ def test_resume_decisions(tmp_path):
     assert state(_folder(tmp_path / "frames", toml, frames=2400)).status == "conflict"
 
 
+def test_resume_takes_a_folder_from_before_an_option_was_added_only_if_it_is_at_its_default(tmp_path):
+    """A later po4ao adds config keys (off by default): a run folder written before them is still this
+    bench's run when the new keys hold their defaults, not when one is set."""
+    cfg = config_mod.load("tiny")
+    toml = config_mod.to_toml(cfg)
+    older = "\n".join(line for line in toml.splitlines() if not line.startswith("dither_sigma"))
+    assert older != toml
+    assert resume_state(_folder(tmp_path / "old", older), toml, PHASES, 1200, 800, OPTIONS).status == "done"
+    cfg.po4ao.dither_sigma = 0.01
+    r = resume_state(tmp_path / "old", config_mod.to_toml(cfg), PHASES, 1200, 800, OPTIONS)
+    assert r.status == "conflict" and "po4ao.dither_sigma" in r.reason
+    # a key the folder has and this config lacks (an option since removed) is another protocol
+    r = resume_state(_folder(tmp_path / "newer", toml + "\n[extra]\nkey = 1\n"), toml, PHASES, 1200, 800, OPTIONS)
+    assert r.status == "conflict" and "extra.key" in r.reason
+    r = resume_state(_folder(tmp_path / "garbled", "not = [toml"), toml, PHASES, 1200, 800, OPTIONS)
+    assert r.status == "conflict" and "not TOML" in r.reason
+
+
 @pytest.mark.parametrize("option, value, named", [
     ("reference_gain", 0.5, "--reference-gain"), ("paced", False, "--paced"), ("learner_device", "cuda", "--learner-device")])
 def test_resume_refuses_a_folder_run_with_other_run_options(tmp_path, option, value, named):
