@@ -78,6 +78,7 @@ def main() -> int:
     p.add_argument("--settle-s", type=float, default=3.0, help="the console runs this long before its window opens [s]")
     p.add_argument("--out", type=Path, default=Path("runs") / f"console-latency-{time.strftime('%Y%m%d-%H%M%S')}")
     p.add_argument("--json", type=Path, default=None, help="also write the result here")
+    p.add_argument("--console-args", default="", help="extra arguments for po4ao console, e.g. '--state-period-s 5'")
     args = p.parse_args()
     python = Path(sys.executable)
     sets = [f"loop.loop_hz={args.hz}", "plant.mode=realtime"]
@@ -92,7 +93,7 @@ def main() -> int:
     loop, ep = new_loop_name("console"), plant_endpoint()
     result = {"date": str(datetime.date.today()), "machine": cpu_name(), "cpu": cpu_record(), "python": platform.python_version(),
               "scenario": args.scenario, "hz": args.hz, "controller": args.controller, "window_s": args.seconds,
-              "plant_fifo": bool(rt), "command": " ".join(sys.argv), "trials": []}
+              "plant_fifo": bool(rt), "console_args": args.console_args, "command": " ".join(sys.argv), "trials": []}
     print(f"{result['date']}, {result['machine']}, Python {result['python']}, {args.scenario} at {args.hz:.0f} Hz, "
           f"{args.controller}, {args.trials} x [without, with] windows of {args.seconds:.0f} s\n")
     print("| trial | console | frames | dropped | actor obs->cmd p50 / p99 [us] | late frames |")
@@ -110,7 +111,8 @@ def main() -> int:
                 if with_console:
                     port = free_port()
                     console = children.start("console", [str(python.parent / "po4ao"), "console", "--loop", loop,
-                                                         "--connect", ep, "--port", str(port)], out / f"console-{trial}.log")
+                                                         "--connect", ep, "--port", str(port), *args.console_args.split()],
+                                             out / f"console-{trial}.log")
                     poller = threading.Thread(target=page, args=(port, stop), daemon=True)
                     poller.start()
                 time.sleep(args.settle_s)  # both sides: the console starting, or the one just stopped gone

@@ -26,8 +26,8 @@ class ConsoleOptions:
     """Length of the time series kept and shown [s]."""
     control_timeout_s: float = 2.0
     """Longest wait for a service's answer to a control request [s]."""
-    state_period_s: float = 1.0
-    """How often the console asks each service for its control state [s]."""
+    state_period_s: float = 5.0
+    """How often the console asks each service for its control state (each reply to a request also brings it; a query costs the actor ~40 us at p99 on a shared core when asked every 1 s) [s]."""
 
     def check(self) -> None:
         if not 0 <= self.port <= 65535:
