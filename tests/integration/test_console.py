@@ -172,9 +172,17 @@ def test_console_page_follows_the_loop_and_its_controls_reach_the_services(servi
         click("controller-apply")
         said = answer("actor", "controller")
         assert said.startswith("controller: accepted") and "episode boundary" in said, said
-        switched = st["actor"].until(lambda s: s.state == "integrator" and "integrator in the loop" in s.message,
-                                     30, "the integrator in the loop")
-        assert switched.counters["episodes"] <= pre.counters["episodes"] + 2, (pre.counters, switched.counters)
+        # the statuses since `pre`, in order: the first that shows the request recorded, then the switch
+        # at the boundary that follows it (one episode later, two with the runner's build on a busy host)
+        asked = st["actor"].following()
+        while "controller integrator," not in asked.message:
+            asked = st["actor"].following()
+            assert asked.t_ns < pre.t_ns + 60e9, f"the request not in the actor's status within 60 s: {asked}"
+        switched = asked
+        while not (switched.state == "integrator" and "integrator in the loop" in switched.message):
+            switched = st["actor"].following()
+            assert switched.t_ns < asked.t_ns + 30e9, f"the integrator not in the loop within 30 s: {switched}"
+        assert switched.counters["episodes"] <= asked.counters["episodes"] + 2, (asked.counters, switched.counters)
         going = st["actor"].until(lambda s: s.counters["frames"] > switched.counters["frames"] + EPISODE, 20, "frames going on")
         assert going.state == "integrator"
         wait.until(lambda d: text("controller-now") == "integrator")
