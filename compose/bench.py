@@ -21,6 +21,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import os
 import shutil
 import sys
 import time
@@ -72,6 +73,8 @@ class BenchOptions:
     """Longest wait for the services' liveliness tokens [s]."""
     in_plant: bool = True
     """Integrator phases run as the plant's own integrator, no actor, no bus (the same residual sequence, ~2.5x the frames/s); --no-in-plant: over the bus."""
+    linear_from: str = ""
+    """An earlier bench folder whose linear controllers' finished runs a new run folder takes (same scenario, seed, frames, reference gain and config but for PO4AO's own hyperparameters, po4ao.* less episode_frames and warmup_episodes): only PO4AO runs, to try its options on the same baselines."""
 
     def check(self) -> None:
         """Raise ValueError for values the bench cannot run with."""
@@ -125,8 +128,9 @@ def plan(opts: BenchOptions, out: Path, overrides: list[str] = ()) -> list[Plann
 @dataclass
 class Resume:
     """What to do with a run folder: status new (nothing there), done (a complete summary: not
-    rerun), partial (rerun, keeping `keep`: the phases that ran to the end) or conflict (another
-    protocol: stop, `reason` says why)."""
+    rerun), partial (rerun, keeping `keep`: the phases that ran to the end), reuse (new, taking
+    `keep` from the --linear-from folder's run) or conflict (another protocol: stop, `reason` says
+    why)."""
 
     status: str
     keep: dict[str, dict[str, Any]] = field(default_factory=dict)
@@ -205,16 +209,72 @@ def resume_state(run_dir: Path, config_toml: str, planned: Sequence[Phase], fram
     except (OSError, ValueError):
         pass
     phases_rec = record.get("phases", {})
-
-    def finished(ph: Phase) -> bool:
-        rec = phases_rec.get(ph.label)
-        return bool(rec and rec.get("exits") and not any(rec["exits"].values())
-                    and rec.get("controller") == ph.controller and rec.get("gain") is not None
-                    and abs(float(rec["gain"]) - ph.gain) < 1e-9
-                    and (run_dir / "telemetry" / f"{ph.label}.h5").is_file())
-
-    keep = {ph.label: phases_rec[ph.label] for ph in planned if finished(ph)}
+    keep = {ph.label: phases_rec[ph.label] for ph in planned if phase_finished(run_dir, phases_rec.get(ph.label), ph)}
     return Resume("partial", keep, reason=f"{len(keep)} of {len(labels)} controllers ran to the end")
+
+
+def phase_finished(run_dir: Path, rec: Mapping[str, Any] | None, ph: Phase) -> bool:
+    """Whether run.json's record `rec` of a phase in `run_dir` says it ran `ph` (its controller and
+    gain) to the end, every child exiting cleanly, and its telemetry is there."""
+    return bool(rec and rec.get("exits") and not any(rec["exits"].values())
+                and rec.get("controller") == ph.controller and rec.get("gain") is not None
+                and abs(float(rec["gain"]) - ph.gain) < 1e-9
+                and (run_dir / "telemetry" / f"{ph.label}.h5").is_file())
+
+
+def po4ao_only(key: str) -> bool:
+    """Whether a dotted config key is read by PO4AO alone: its hyperparameters, less the episode
+    length and warm-up that set every controller's frames and the linear ones' tuning schedules."""
+    return key.startswith("po4ao.") and key not in ("po4ao.episode_frames", "po4ao.warmup_episodes")
+
+
+def linear_from(base_dir: Path, config_toml: str, planned: Sequence[Phase], frames: int, eval_from: int,
+                options: Mapping[str, Any]) -> Resume:
+    """What a new run folder takes from `base_dir`, a run folder of an earlier bench: Resume('reuse',
+    keep={label: its record there}) for every planned phase without a learner, or 'conflict' with the
+    reason when `base_dir` is not the same protocol for them (see BenchOptions.linear_from)."""
+    try:
+        record = json.loads((base_dir / "run.json").read_text())
+        written = (base_dir / "config.toml").read_text()
+    except (OSError, ValueError) as exc:
+        return Resume("conflict", reason=f"--linear-from: {base_dir}: no readable run record ({exc})")
+    keys = [k for k in config_differences(written, config_toml, new_defaults=True) if not po4ao_only(k)]
+    if keys:
+        return Resume("conflict", reason=f"--linear-from: {base_dir / 'config.toml'} differs beyond PO4AO's options "
+                      f"(in {', '.join(keys[:6]) + (' ...' if len(keys) > 6 else '')})")
+    if (record.get("frames"), record.get("eval_from")) != (frames, eval_from):
+        return Resume("conflict", reason=f"--linear-from: {base_dir}: {record.get('frames')} frames, evaluation from "
+                      f"{record.get('eval_from')}; this bench: {frames}, from {eval_from}")
+    ran = (record.get("options") or {}).get("reference_gain")
+    if ran != options.get("reference_gain"):
+        return Resume("conflict", reason=f"--linear-from: {base_dir} ran with --reference-gain {ran} "
+                      f"(this bench: {options.get('reference_gain')})")
+    linear = [ph for ph in planned if not ph.learns]
+    recs = record.get("phases", {})
+    missing = [ph.label for ph in linear if not phase_finished(base_dir, recs.get(ph.label), ph)]
+    if missing:
+        return Resume("conflict", reason=f"--linear-from: {base_dir} has no finished run of {', '.join(missing)}")
+    keep = {ph.label: dict(recs[ph.label]) | {"reused_from": str(base_dir)} for ph in linear}
+    return Resume("reuse", keep, reason=f"{', '.join(keep)} taken from {base_dir}")
+
+
+def take_phases(base_dir: Path, run_dir: Path, labels: Sequence[str]) -> None:
+    """Put the files of phases `labels` of run folder `base_dir` into `run_dir`: telemetry, the
+    services' summaries and logs (hard links where the file system allows: they are never written
+    again, and a telemetry file is hundreds of MB)."""
+    for label in labels:
+        names = [f"telemetry/{label}.h5"] + [f"{d}/{s}-{label}.{ext}" for d, ext in (("services", "json"), ("logs", "log"))
+                                             for s in Experiment.SERVICES]
+        for name in names:
+            src, dst = base_dir / name, run_dir / name
+            if not src.is_file():
+                continue
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            dst.unlink(missing_ok=True)
+            try:
+                os.link(src, dst)
+            except OSError:
+                shutil.copy2(src, dst)
 
 
 class Bench:
@@ -232,8 +292,14 @@ class Bench:
 
     def decisions(self) -> list[tuple[Planned, Resume]]:
         options = dataclasses.asdict(self.ropts)
-        return [(p, resume_state(p.run_dir, config_mod.to_toml(p.cfg), self.phases, p.frames, p.eval_from, options))
-                for p in self.planned]
+        out = []
+        for p in self.planned:
+            toml = config_mod.to_toml(p.cfg)
+            r = resume_state(p.run_dir, toml, self.phases, p.frames, p.eval_from, options)
+            if r.status == "new" and self.opts.linear_from:
+                r = linear_from(Path(self.opts.linear_from) / p.run_dir.name, toml, self.phases, p.frames, p.eval_from, options)
+            out.append((p, r))
+        return out
 
     def meta(self) -> dict[str, Any]:
         return {"command": " ".join(self.argv or []), "scenarios": list(dict.fromkeys(p.scenario for p in self.planned)),
@@ -241,7 +307,8 @@ class Bench:
                 "reference_gain": self.opts.reference_gain, "gain_scan": self.ropts.gain_scan,
                 "frames": {p.scenario: p.frames for p in self.planned},
                 "eval_frames": {p.scenario: p.frames - p.eval_from for p in self.planned},
-                "episode_frames": {p.scenario: p.cfg.po4ao.episode_frames for p in self.planned}, "paced_po4ao": self.opts.paced}
+                "episode_frames": {p.scenario: p.cfg.po4ao.episode_frames for p in self.planned}, "paced_po4ao": self.opts.paced,
+                **({"linear_from": self.opts.linear_from} if self.opts.linear_from else {})}
 
     def write_tables(self) -> dict[str, Any]:
         for p in self.planned:
@@ -276,6 +343,11 @@ class Bench:
                 if r.status == "partial":
                     log.info("%s: resuming %s: %s (%s kept)", where, p.run_dir, r.reason, ", ".join(r.keep) or "none")
                     (p.run_dir / "summary.json").unlink(missing_ok=True)
+                elif r.status == "reuse":
+                    if p.run_dir.exists():
+                        shutil.rmtree(p.run_dir)  # nothing of this bench in it (its decision was 'new')
+                    take_phases(Path(self.opts.linear_from) / p.run_dir.name, p.run_dir, list(r.keep))
+                    log.info("%s: %s", where, r.reason)
                 elif p.run_dir.exists() and r.reason:
                     log.info("%s: %s has %s: run afresh", where, p.run_dir, r.reason)
                     shutil.rmtree(p.run_dir)
@@ -379,4 +451,5 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["BenchOptions", "Bench", "DEFAULT_SCENARIOS", "RESUME_OPTIONS", "Resume", "build_parser", "main", "plan", "resume_state", "run_options"]
+__all__ = ["BenchOptions", "Bench", "DEFAULT_SCENARIOS", "RESUME_OPTIONS", "Resume", "build_parser", "linear_from", "main",
+           "phase_finished", "plan", "po4ao_only", "resume_state", "run_options", "take_phases"]

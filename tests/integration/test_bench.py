@@ -1,7 +1,9 @@
 """`po4ao bench` as a user runs it on `tiny`, every controller, short episodes: Ctrl-C during the
 first run exits 130 with nothing left running; the same command then resumes and writes the bench
 folder (bench.json, bench.md with every column of the table filled, the figures, the run folder),
-its numbers those of the run's own summary; a third time, the finished run folder is not rerun."""
+its numbers those of the run's own summary; a third time, the finished run folder is not rerun; and
+a bench with another PO4AO option and --linear-from that folder runs PO4AO alone, the linear rows
+those of the first bench."""
 
 from __future__ import annotations
 
@@ -24,8 +26,8 @@ SHORT = ["--scenarios", "tiny", "--seeds", "1", "--controllers", *CONTROLLERS, "
 FRAMES, EVAL_FROM = (3 + 8 + 3) * 200, (3 + 8) * 200
 
 
-def bench(out, **kw) -> subprocess.Popen:
-    return subprocess.Popen([console_script("po4ao"), "bench", *SHORT, "--out", str(out)], stdout=subprocess.PIPE,
+def bench(out, *extra, **kw) -> subprocess.Popen:
+    return subprocess.Popen([console_script("po4ao"), "bench", *SHORT, *extra, "--out", str(out)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, **kw)
 
 
@@ -125,3 +127,21 @@ def test_bench_on_tiny_interrupts_resumes_and_fills_the_table(tmp_path):
     assert rc == 0, err[-3000:]
     assert "not rerun" in err
     assert {lb: (run_dir / "telemetry" / f"{lb}.h5").stat().st_mtime_ns for lb in LABELS} == before
+
+    # PO4AO with another option on the same baselines: the linear phases are taken, not run
+    other = tmp_path / "ema"
+    rc, _, err = finish(bench(other, "--linear-from", str(out), "--set", "po4ao.policy_ema=0.5"), 300)
+    assert rc == 0, err[-3000:]
+    record = json.loads((other / "tiny-seed1" / "run.json").read_text())["phases"]
+    for lb in LABELS[:4]:
+        assert record[lb]["reused_from"] == str(run_dir), lb
+        assert (other / "tiny-seed1" / "telemetry" / f"{lb}.h5").stat().st_ino == (run_dir / "telemetry" / f"{lb}.h5").stat().st_ino
+    assert "reused_from" not in record["po4ao"] and record["po4ao"]["exits"]
+    assert "policy_ema = 0.5" in (other / "tiny-seed1" / "config.toml").read_text()
+    u = json.loads((other / "bench.json").read_text())["scenarios"]["tiny"]
+    for row in CONTROLLERS[:4]:
+        assert u["rows"][row]["residual_nm_rms"] == t["rows"][row]["residual_nm_rms"], row
+    assert u["rows"]["po4ao"]["residual_nm_rms"]["mean"] is not None
+    # a change the linear controllers see is refused before anything runs
+    rc, _, err = finish(bench(tmp_path / "refused", "--linear-from", str(out), "--set", "atmosphere.L0_m=10.0"), 60)
+    assert rc == 2 and "differs beyond PO4AO's options (in atmosphere.L0_m)" in err, err[-2000:]

@@ -15,7 +15,7 @@ from po4ao.analysis.bench import (ON_SKY, RunResult, aggregate, frames_to_beat, 
                                   seed_rows, table_head, write_bench)
 from po4ao.analysis.compare import best_of, is_linear, table_order
 from po4ao.common import config as config_mod
-from po4ao.compose.bench import BenchOptions, Resume, plan, resume_state, run_options
+from po4ao.compose.bench import BenchOptions, Resume, linear_from, plan, po4ao_only, resume_state, run_options, take_phases
 from po4ao.compose.run import Phase, RunOptions, phases
 
 STARTS = [0, 200, 400, 600, 800, 1000]
@@ -298,6 +298,44 @@ def test_resume_takes_a_folder_from_before_an_option_was_added_only_if_it_is_at_
     assert r.status == "conflict" and "extra.key" in r.reason
     r = resume_state(_folder(tmp_path / "garbled", "not = [toml"), toml, PHASES, 1200, 800, OPTIONS)
     assert r.status == "conflict" and "not TOML" in r.reason
+
+
+def test_linear_from_takes_the_linear_phases_of_a_run_that_differs_only_in_po4aos_options(tmp_path):
+    cfg = config_mod.load("tiny")
+    base = _folder(tmp_path / "base", config_mod.to_toml(cfg))
+    cfg.po4ao.policy_ema, cfg.po4ao.ensemble = 0.9, 3
+    toml = config_mod.to_toml(cfg)
+    r = linear_from(base, toml, PHASES, 1200, 800, OPTIONS)
+    assert r.status == "reuse" and set(r.keep) == {"integrator", "integrator-g0.60"}  # not po4ao: it learns
+    assert all(rec["reused_from"] == str(base) and rec["exits"] for rec in r.keep.values())
+    # what the linear controllers read, or another protocol, is refused with the reason
+    for key, value, named in (("episode_frames", 500, "po4ao.episode_frames"), ("warmup_episodes", 2, "po4ao.warmup_episodes")):
+        other = config_mod.load("tiny")
+        setattr(other.po4ao, key, value)
+        r = linear_from(base, config_mod.to_toml(other), PHASES, 1200, 800, OPTIONS)
+        assert r.status == "conflict" and named in r.reason, r
+    assert "plant.seed" in linear_from(base, toml.replace("seed = 1", "seed = 2", 1), PHASES, 1200, 800, OPTIONS).reason
+    r = linear_from(base, toml, PHASES, 2400, 800, OPTIONS)
+    assert r.status == "conflict" and "1200 frames" in r.reason and "this bench: 2400" in r.reason
+    assert "--reference-gain" in linear_from(base, toml, PHASES, 1200, 800, OPTIONS | {"reference_gain": 0.5}).reason
+    cut = _folder(tmp_path / "cut", config_mod.to_toml(config_mod.load("tiny")), telemetry=["integrator", "po4ao"])
+    r = linear_from(cut, toml, PHASES, 1200, 800, OPTIONS)
+    assert r.status == "conflict" and "no finished run of integrator-g0.60" in r.reason
+    assert linear_from(tmp_path / "absent", toml, PHASES, 1200, 800, OPTIONS).status == "conflict"
+    assert po4ao_only("po4ao.bootstrap") and not po4ao_only("control.gain") and not po4ao_only("po4ao.episode_frames")
+
+
+def test_take_phases_links_the_telemetry_summaries_and_logs_of_the_phases_named(tmp_path):
+    base = tmp_path / "base"
+    for name in ("telemetry/integrator.h5", "services/plant-integrator.json", "logs/plant-integrator.log",
+                 "telemetry/po4ao.h5", "services/learner-po4ao.json"):
+        (base / name).parent.mkdir(parents=True, exist_ok=True)
+        (base / name).write_text(name)
+    new = tmp_path / "new"
+    take_phases(base, new, ["integrator"])
+    assert sorted(str(p.relative_to(new)) for p in new.rglob("*") if p.is_file()) == [
+        "logs/plant-integrator.log", "services/plant-integrator.json", "telemetry/integrator.h5"]
+    assert (new / "telemetry/integrator.h5").read_text() == "telemetry/integrator.h5"
 
 
 @pytest.mark.parametrize("option, value, named", [
