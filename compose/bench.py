@@ -73,6 +73,8 @@ class BenchOptions:
     """Longest wait for the services' liveliness tokens [s]."""
     in_plant: bool = True
     """Integrator phases run as the plant's own integrator, no actor, no bus (the same residual sequence, ~2.5x the frames/s); --no-in-plant: over the bus."""
+    rerun: list[str] = field(default_factory=list)
+    """Controllers to run again in the run folders that have them (after a change of their code that the config does not show; best-gain: every gain of the scan)."""
     linear_from: str = ""
     """An earlier bench folder whose linear controllers' finished runs a new run folder takes (same scenario, seed, frames, reference gain and config but for PO4AO's own hyperparameters, po4ao.* less episode_frames and warmup_episodes): only PO4AO runs, to try its options on the same baselines."""
 
@@ -82,7 +84,7 @@ class BenchOptions:
             raise ValueError("--seeds must be >= 1")
         if not self.scenarios or not self.controllers:
             raise ValueError("--scenarios and --controllers need at least one name each")
-        unknown = [c for c in self.controllers if c not in ROWS]
+        unknown = [c for c in [*self.controllers, *self.rerun] if c not in ROWS]
         if unknown:
             raise ValueError(f"unknown controller {', '.join(unknown)}; expected {', '.join(ROWS)}")
         if self.train_episodes < 0 or self.eval_episodes < 1:
@@ -169,7 +171,7 @@ labels: a folder that ran with other values is another protocol."""
 
 
 def resume_state(run_dir: Path, config_toml: str, planned: Sequence[Phase], frames: int, eval_from: int,
-                 options: Mapping[str, Any]) -> Resume:
+                 options: Mapping[str, Any], rerun: Sequence[str] = ()) -> Resume:
     """Whether the run folder `run_dir` is to be run, rerun in part, left as it is, or is another protocol.
 
     Parameters
@@ -179,6 +181,8 @@ def resume_state(run_dir: Path, config_toml: str, planned: Sequence[Phase], fram
     frames, eval_from : frames per controller and first frame of the evaluation window [frames]
     options : the run options it is to have (dataclasses.asdict of its RunOptions); those of
         RESUME_OPTIONS must equal run.json's
+    rerun : labels of phases to run again even where they ran to the end (a folder with any of
+        them is then 'partial' without them)
     """
     record_path = run_dir / "run.json"
     if not record_path.is_file():
@@ -201,16 +205,19 @@ def resume_state(run_dir: Path, config_toml: str, planned: Sequence[Phase], fram
     if differ:
         return Resume("conflict", reason=f"{record_path} ran with other options: {', '.join(differ)}")
     labels = [ph.label for ph in planned]
+    phases_rec = record.get("phases", {})
+    again = [label for label in labels if label in rerun and label in phases_rec]
     try:
         summary = json.loads((run_dir / "summary.json").read_text())
         if set(labels) <= set(summary.get("controllers", {})) and summary.get("frames") == frames \
-                and summary.get("stats_from") == eval_from:
+                and summary.get("stats_from") == eval_from and not again:
             return Resume("done", reason="its summary has every controller")
     except (OSError, ValueError):
         pass
-    phases_rec = record.get("phases", {})
-    keep = {ph.label: phases_rec[ph.label] for ph in planned if phase_finished(run_dir, phases_rec.get(ph.label), ph)}
-    return Resume("partial", keep, reason=f"{len(keep)} of {len(labels)} controllers ran to the end")
+    keep = {ph.label: phases_rec[ph.label] for ph in planned
+            if ph.label not in rerun and phase_finished(run_dir, phases_rec.get(ph.label), ph)}
+    return Resume("partial", keep, reason=f"{len(keep)} of {len(labels)} controllers ran to the end"
+                  + (f", {', '.join(again)} to run again (--rerun)" if again else ""))
 
 
 def phase_finished(run_dir: Path, rec: Mapping[str, Any] | None, ph: Phase) -> bool:
@@ -293,13 +300,21 @@ class Bench:
     def decisions(self) -> list[tuple[Planned, Resume]]:
         options = dataclasses.asdict(self.ropts)
         out = []
+        rerun = self.rerun_labels()
         for p in self.planned:
             toml = config_mod.to_toml(p.cfg)
-            r = resume_state(p.run_dir, toml, self.phases, p.frames, p.eval_from, options)
+            r = resume_state(p.run_dir, toml, self.phases, p.frames, p.eval_from, options, rerun)
             if r.status == "new" and self.opts.linear_from:
                 r = linear_from(Path(self.opts.linear_from) / p.run_dir.name, toml, self.phases, p.frames, p.eval_from, options)
             out.append((p, r))
         return out
+
+    def rerun_labels(self) -> list[str]:
+        """The phase labels of the --rerun controllers (best-gain: the scan's, the reference integrator
+        not among them unless named)."""
+        rows = set(self.opts.rerun)
+        return [ph.label for ph in self.phases
+                if (ph.label if ph.controller != INTEGRATOR else (INTEGRATOR if ph.label == INTEGRATOR else BEST_GAIN)) in rows]
 
     def meta(self) -> dict[str, Any]:
         return {"command": " ".join(self.argv or []), "scenarios": list(dict.fromkeys(p.scenario for p in self.planned)),
@@ -389,7 +404,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"{docs['controllers']} (default: all)")
     g.add_argument("--gain-scan", nargs="*", type=float, default=None, metavar="GAIN",
                    help=f"{docs['gain_scan']} (default: {' '.join(map(str, DEFAULT_SCAN))})")
-    add_options(p, BenchOptions, skip=("scenarios", "controllers", "gain_scan"), title="bench")
+    add_options(p, BenchOptions, skip=("scenarios", "controllers", "gain_scan", "rerun"), title="bench")
+    p.add_argument("--rerun", nargs="+", choices=ROWS, default=None, metavar="NAME", help=docs["rerun"])
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one config value in every scenario (repeatable; TOML syntax for the value, e.g. "
                         "--set po4ao.episode_frames=200); plant.seed is the bench's; keys below")
@@ -405,7 +421,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     cli.setup_logging(args.log_level, "bench")
     opts = options_from_args(args, BenchOptions)
-    for name in ("scenarios", "controllers", "gain_scan"):
+    for name in ("scenarios", "controllers", "gain_scan", "rerun"):
         value = getattr(args, name)
         if value is not None:
             setattr(opts, name, list(value))

@@ -119,7 +119,7 @@ class LagVector:
 
 
 MAX_RAISES = 4
-"""Times a fit raises every lambda 10x at most for the loop to be stable down to the minimum sensor response [-]."""
+"""Times a fit raises a lambda 10x at most for the loop to be stable down to the minimum sensor response [-]."""
 
 @dataclass
 class LinearPredictor:
@@ -141,7 +141,11 @@ class LinearPredictor:
     holdout_error: float
     """Held-out prediction error / held-out POL power, all modes scaled to unit rms (NaN: no split) [-]."""
     raised: int = 0
-    """Times every lambda was raised 10x for the loop to be stable down to the minimum sensor response [-]."""
+    """Times a lambda was raised 10x for the loop to be stable down to the minimum sensor response, at
+    most over the modes ('modal': each mode's own, only where its loop needed it; 'eof': every
+    lambda together) [-]."""
+    raised_modes: int = 0
+    """Predicted modes whose lambda was raised [-]."""
     stable: bool = True
     """The loop with this predictor is stable down to the minimum sensor response (False: it was not,
     even with every lambda raised MAX_RAISES times; the controller then does not use it)."""
@@ -259,6 +263,27 @@ def pol_loop_radius(F: np.ndarray, history: int, delay: int, response: float, ga
     return float(np.exp(logs / max(counted, 1)))
 
 
+def modal_loop_radius(w: np.ndarray, delay: int, response: float, gain: float, leak: float) -> np.ndarray:
+    """Per mode, the spectral radius of the loop that `pol_loop_radius` iterates, for a 'modal'
+    predictor: mode j's own n-tap filter w[j] (m, n), newest tap first [-]. The modes' loops do not
+    couple, so each is exact from the eigenvalues of its (n + d) x (n + d) state matrix, the state
+    (y_t .. y_(t-n+1), u_(t-1) .. u_(t-d)); the largest is `pol_loop_radius` of the diagonal filter."""
+    w = np.atleast_2d(np.asarray(w, float))
+    m, n = w.shape
+    d = int(delay)
+    a, leakback = leak - gain, 1.0 - response
+    A = np.zeros((m, n + d, n + d))
+    A[:, 0, n + d - 1] = -leakback                       # y_t = -(1 - gamma) u_(t-d)
+    for k in range(1, n):
+        A[:, k, k - 1] = 1.0                             # the older y's shift
+    A[:, n, n] += a                                      # u_t = (leak - g) u_(t-1) - g sum_k w_k y_(t-k)
+    A[:, n, n + d - 1] += gain * w[:, 0] * leakback      #   (its y_t term through y_t's own row)
+    A[:, n, :n - 1] -= gain * w[:, 1:]
+    for i in range(1, d):
+        A[:, n + i, n + i - 1] = 1.0                     # the older u's shift
+    return np.max(np.abs(np.linalg.eigvals(A)), axis=1)
+
+
 def fit_predictor(segments: list[np.ndarray], history: int, delay: int, regressor: str = "eof",
                   regularisation: tuple[float, ...] | list[float] = (1e-4, 1e-3, 1e-2, 1e-1, 1.0),
                   holdout_fraction: float = 0.25, min_response: float = 0.0, gain: float = 1.0,
@@ -305,27 +330,43 @@ def fit_predictor(segments: list[np.ndarray], history: int, delay: int, regresso
             choice = np.argmin(errors, axis=0)
             holdout = float(errors[choice, np.arange(m)].sum() / max(zzv.sum(), 1e-300))
     G, B, _, N = _grams(segs, n, d, full)
-    eig = np.linalg.eigh(G) if full else None
     scaled = np.tile(scale, n)
-    raised = 0
-    while True:
-        lam = rel[choice] * N * 10.0**raised
-        if full:
-            e, V = eig
+    responses = (min_response, 0.5 * (1.0 + min_response))
+    if full:
+        e, V = np.linalg.eigh(G)
+        raised = 0
+        while True:  # the modes' loops couple through F: every lambda together
+            lam = rel[choice] * N * 10.0**raised
             W = V @ ((V.T @ B) / (e[:, None] + lam[None, :]))  # column j: (G + lam_j I)^-1 B_j
-        else:
-            w = _solve_modal(G, B, lam)  # (m, n)
-            W = np.zeros((n * m, m))
-            for k in range(n):
-                W[k * m + np.arange(m), np.arange(m)] = w[:, k]
-        F = W.T * scale[:, None] / scaled[None, :]  # back to nm: y_hat_j = s_j sum W (y / s)
-        stable = min_response <= 0.0 or all(
-            pol_loop_radius(F, n, d, r, gain, leak) < 1.0 for r in (min_response, 0.5 * (1.0 + min_response)))
-        if stable or raised == MAX_RAISES:
-            break
-        raised += 1
-    return LinearPredictor(F=F, history=n, delay=d, regressor=regressor, lambdas=rel[choice] * 10.0**raised,
-                           samples=int(N), holdout_error=holdout, raised=raised, stable=stable)
+            F = W.T * scale[:, None] / scaled[None, :]  # back to nm: y_hat_j = s_j sum W (y / s)
+            stable = min_response <= 0.0 or all(pol_loop_radius(F, n, d, r, gain, leak) < 1.0 for r in responses)
+            if stable or raised == MAX_RAISES:
+                break
+            raised += 1
+        raises = np.full(m, raised)
+    else:
+        # each mode's loop on its own (exact, `modal_loop_radius`): lambda is raised only where that
+        # mode's loop needs it, so a slow, well predicted mode (tip/tilt) keeps its sharp filter
+        raises = np.zeros(m, np.int64)
+        while True:
+            w = _solve_modal(G, B, rel[choice] * N * 10.0**raises)  # (m, n); scaling cancels per mode
+            if min_response <= 0.0:
+                stable = True
+                break
+            radius = np.max([modal_loop_radius(w, d, r, gain, leak) for r in responses], axis=0)
+            grow = (radius >= 1.0) & (raises < MAX_RAISES)
+            stable = bool(np.all(radius < 1.0))
+            if not grow.any():
+                break
+            raises[grow] += 1
+        W = np.zeros((n * m, m))
+        for k in range(n):
+            W[k * m + np.arange(m), np.arange(m)] = w[:, k]
+        F = W.T * scale[:, None] / scaled[None, :]
+    return LinearPredictor(F=F, history=n, delay=d, regressor=regressor, lambdas=rel[choice] * 10.0**raises,
+                           samples=int(N), holdout_error=holdout, raised=int(raises.max(initial=0)),
+                           raised_modes=int(np.count_nonzero(raises)), stable=stable)
 
 
-__all__ = ["REGRESSORS", "LagVector", "LinearPredictor", "PseudoOpenLoop", "fit_predictor", "pol_loop_radius"]
+__all__ = ["REGRESSORS", "LagVector", "LinearPredictor", "PseudoOpenLoop", "fit_predictor", "modal_loop_radius",
+           "pol_loop_radius"]

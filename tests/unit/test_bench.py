@@ -282,6 +282,23 @@ def test_resume_decisions(tmp_path):
     assert state(_folder(tmp_path / "frames", toml, frames=2400)).status == "conflict"
 
 
+def test_rerun_runs_the_named_phases_again_in_a_finished_folder_and_keeps_the_rest(tmp_path):
+    """--rerun (a controller's code changed; its config did not): a complete folder becomes partial
+    without that phase; best-gain names the scan's gains, not the reference integrator."""
+    toml = config_mod.to_toml(config_mod.load("tiny"))
+    done = _folder(tmp_path / "done", toml)
+    r = resume_state(done, toml, PHASES, 1200, 800, OPTIONS, rerun=["po4ao"])
+    assert r.status == "partial" and set(r.keep) == {"integrator", "integrator-g0.60"} and "po4ao to run again" in r.reason
+    assert resume_state(done, toml, PHASES, 1200, 800, OPTIONS, rerun=["predictive"]).status == "done"  # not in it
+    from po4ao.compose.bench import Bench
+    bench = Bench(BenchOptions(scenarios=["tiny"], seeds=1, gain_scan=[0.6], rerun=["best-gain"]), tmp_path, [])
+    assert bench.rerun_labels() == ["integrator-g0.60"]
+    bench.opts.rerun = ["integrator", "modal-gains"]
+    assert bench.rerun_labels() == ["integrator", "modal-gains"]
+    with pytest.raises(ValueError, match="unknown controller"):
+        BenchOptions(rerun=["pid"]).check()
+
+
 def test_resume_takes_a_folder_from_before_an_option_was_added_only_if_it_is_at_its_default(tmp_path):
     """A later po4ao adds config keys (off by default): a run folder written before them is still this
     bench's run when the new keys hold their defaults, not when one is set."""

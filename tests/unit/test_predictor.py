@@ -9,7 +9,7 @@ import pytest
 from po4ao.actor.predictive import PredictiveRunner
 from po4ao.actor.runner import IntegratorRunner, Runner
 from po4ao.common import config
-from po4ao.common.control.predictor import LagVector, PseudoOpenLoop, fit_predictor, pol_loop_radius
+from po4ao.common.control.predictor import LagVector, PseudoOpenLoop, fit_predictor, modal_loop_radius, pol_loop_radius
 from po4ao.common.transport import messages as msg
 from po4ao.plant.stepper import SystemStepper
 
@@ -167,6 +167,53 @@ def test_pol_loop_radius_of_a_one_tap_predictor_is_the_known_pole():
     for f, g, leak, gamma in ((3.0, 1.0, 1.0, 0.6), (3.0, 1.0, 1.0, 0.8), (2.0, 0.5, 0.99, 0.5)):
         want = abs(leak - g + g * f * (1 - gamma))
         assert abs(pol_loop_radius(np.array([[f]]), 1, 1, gamma, g, leak) - want) < 1e-6
+
+
+@pytest.mark.parametrize("n, d", [(1, 1), (4, 2), (3, 3)])
+def test_modal_loop_radius_is_the_iterated_radius_of_each_modes_own_loop(n, d):
+    """The exact per-mode radius (eigenvalues) against `pol_loop_radius` iterating the diagonal
+    filter of each mode alone, stable and unstable ones, and the n = d = 1 pole."""
+    rng = np.random.default_rng(n + 10 * d)
+    w = rng.standard_normal((8, n)) * np.linspace(0.1, 12.0, 8)[:, None]  # from well inside to far outside
+    for gamma, g, leak in ((0.6, 1.0, 0.99), (0.8, 0.7, 1.0)):
+        exact = modal_loop_radius(w, d, gamma, g, leak)
+        iterated = [pol_loop_radius(_diag_filter(w[j:j + 1]), n, d, gamma, g, leak, steps=4000) for j in range(8)]
+        assert exact.shape == (8,) and (exact < 1).any() and (exact > 1).any(), exact
+        np.testing.assert_allclose(exact, iterated, rtol=2e-3)
+    f = 3.0
+    assert modal_loop_radius(np.array([[f]]), 1, 0.6, 1.0, 1.0)[0] == pytest.approx(abs(1.0 - 1.0 + f * 0.4))
+
+
+def _diag_filter(w: np.ndarray) -> np.ndarray:
+    """The (m, n m) filter of a 'modal' predictor with taps w (m, n)."""
+    m, n = w.shape
+    F = np.zeros((m, n * m))
+    for k in range(n):
+        F[np.arange(m), k * m + np.arange(m)] = w[:, k]
+    return F
+
+
+def test_the_stability_margin_raises_lambda_only_for_the_modes_whose_loop_needs_it():
+    """A slow, well predicted mode (a narrow-band AR(2), like tip/tilt's turbulence) and two sines
+    whose sharp predictor is unstable at a 0.6 sensor response: with the margin the sines' lambdas
+    go up until each loop is stable at 0.6 and 0.8, the slow mode keeps the filter and lambda it has
+    without the margin (raising every lambda together, as the EOF fit must, would blur it)."""
+    slow = _ar2(6000, np.array([1.95]), np.array([-0.952]))
+    x = np.concatenate([slow, _sines(6000, m=2) + 1e-3 * np.random.default_rng(1).standard_normal((6000, 2))], axis=1)
+    free = fit_predictor([x], history=4, delay=2, regressor="modal", min_response=0.0)
+    kept = fit_predictor([x], history=4, delay=2, regressor="modal", min_response=0.6, leak=0.99)
+    w_free, w_kept = (p.F.reshape(3, 4, 3)[np.arange(3), :, np.arange(3)] for p in (free, kept))
+    assert max(modal_loop_radius(w_free, 2, 0.6, 1.0, 0.99)[1:]) > 1.0  # the sines need the margin
+    assert kept.stable and kept.raised > 0 and kept.raised_modes == 2
+    assert kept.lambdas[0] == free.lambdas[0] and (kept.lambdas[1:] > free.lambdas[1:]).all()
+    np.testing.assert_allclose(w_kept[0], w_free[0], rtol=1e-12)
+    for r in (0.6, 0.8):
+        assert (modal_loop_radius(w_kept, 2, r, 1.0, 0.99) < 1.0).all()
+    # the slow mode's 2-step prediction with its own lambda vs with the sines' raise
+    blurred = fit_predictor([x[:, :1]], history=4, delay=2, regressor="modal", min_response=0.0,
+                            regularisation=[float(kept.lambdas[1])])
+    err = lambda F: float(np.sqrt(np.mean((x[6:, 0] - sum(F[0, k] * x[4 - k:-2 - k, 0] for k in range(4))) ** 2)))  # noqa: E731
+    assert err(kept.F[:, ::3]) < 0.8 * err(blurred.F), (err(kept.F[:, ::3]), err(blurred.F))
 
 
 # -- the fit against known answers --------------------------------------------------------------------
