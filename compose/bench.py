@@ -38,7 +38,7 @@ from po4ao.common.service.options import add_options, options_from_args
 from po4ao.analysis.bench import BEST_GAIN, LINEAR_ROWS, ROWS, RunResult, load_run, write_bench
 
 from .children import ChildFailed
-from .run import DEFAULT_SCAN, INTEGRATOR, Experiment, Phase, RunOptions, phases, plan_frames
+from .run import DEFAULT_SCAN, INTEGRATOR, PO4AO, Experiment, Phase, RunOptions, phases, plan_frames
 
 log = logging.getLogger("po4ao.compose")
 
@@ -192,10 +192,19 @@ def resume_state(run_dir: Path, config_toml: str, planned: Sequence[Phase], fram
         written = (run_dir / "config.toml").read_text()
     except (OSError, ValueError) as exc:
         return Resume("new", reason=f"unreadable run record ({exc})")
-    if written != config_toml and (keys := config_differences(written, config_toml, new_defaults=True)):
+    keys = config_differences(written, config_toml, new_defaults=True) if written != config_toml else []
+    shared = [k for k in keys if key_owner(k) is None]
+    if shared:
         return Resume("conflict", reason=f"{run_dir / 'config.toml'} is not this bench's config for it "
-                      f"(differs in {', '.join(keys[:6]) + (' ...' if len(keys) > 6 else '')}: "
+                      f"(differs in {', '.join(shared[:6]) + (' ...' if len(shared) > 6 else '')}: "
                       "another --set, or a po4ao version with other config keys)")
+    # keys that one controller alone reads (its own section): its phase may run again with them, the
+    # rest of the folder standing, but only when asked (--rerun): it overwrites that phase's run
+    changed = [ph.label for ph in planned if ph.controller in {key_owner(k) for k in keys}]
+    if unasked := [label for label in changed if label not in rerun]:
+        return Resume("conflict", reason=f"{run_dir / 'config.toml'} differs in {', '.join(keys)}, which only "
+                      f"{', '.join(unasked)} reads: --rerun {' '.join(unasked)} to run it again with them "
+                      "(the other controllers kept), or another --out")
     if (record.get("frames"), record.get("eval_from")) != (frames, eval_from):
         return Resume("conflict", reason=f"{record_path}: {record.get('frames')} frames, evaluation from "
                       f"{record.get('eval_from')}; this bench: {frames}, from {eval_from}")
@@ -216,8 +225,9 @@ def resume_state(run_dir: Path, config_toml: str, planned: Sequence[Phase], fram
         pass
     keep = {ph.label: phases_rec[ph.label] for ph in planned
             if ph.label not in rerun and phase_finished(run_dir, phases_rec.get(ph.label), ph)}
-    return Resume("partial", keep, reason=f"{len(keep)} of {len(labels)} controllers ran to the end"
-                  + (f", {', '.join(again)} to run again (--rerun)" if again else ""))
+    said = [f"{label} to run again ({'its settings changed: ' + ', '.join(keys) if label in changed else '--rerun'})"
+            for label in again]
+    return Resume("partial", keep, reason=", ".join([f"{len(keep)} of {len(labels)} controllers ran to the end", *said]))
 
 
 def phase_finished(run_dir: Path, rec: Mapping[str, Any] | None, ph: Phase) -> bool:
@@ -227,6 +237,15 @@ def phase_finished(run_dir: Path, rec: Mapping[str, Any] | None, ph: Phase) -> b
                 and rec.get("controller") == ph.controller and rec.get("gain") is not None
                 and abs(float(rec["gain"]) - ph.gain) < 1e-9
                 and (run_dir / "telemetry" / f"{ph.label}.h5").is_file())
+
+
+def key_owner(key: str) -> str | None:
+    """The one controller (actor --controller) that reads a dotted config key, or None for a key
+    that more than one reads (the plant's, the loop's, control.*, PO4AO's episode length ...)."""
+    section = key.split(".", 1)[0]
+    if section in ("modal_gains", "predictive"):
+        return section.replace("_", "-")
+    return PO4AO if po4ao_only(key) else None
 
 
 def po4ao_only(key: str) -> bool:
@@ -467,5 +486,5 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["BenchOptions", "Bench", "DEFAULT_SCENARIOS", "RESUME_OPTIONS", "Resume", "build_parser", "linear_from", "main",
+__all__ = ["BenchOptions", "Bench", "DEFAULT_SCENARIOS", "RESUME_OPTIONS", "Resume", "build_parser", "key_owner", "linear_from", "main",
            "phase_finished", "plan", "po4ao_only", "resume_state", "run_options", "take_phases"]

@@ -299,6 +299,30 @@ def test_rerun_runs_the_named_phases_again_in_a_finished_folder_and_keeps_the_re
         BenchOptions(rerun=["pid"]).check()
 
 
+def test_a_controllers_own_settings_changed_rerun_that_controller_when_asked_and_keep_the_rest(tmp_path):
+    """A key of one controller's own section (modal_gains.*, predictive.*, PO4AO's hyperparameters)
+    differs: refused, naming the --rerun that takes it; with that --rerun, partial without that
+    phase. A key more than one controller reads (control.*, po4ao.episode_frames) stays a conflict."""
+    cfg = config_mod.load("tiny")
+    more = phases(RunOptions(gain_scan=[0.6], controllers=["integrator", "modal-gains", "po4ao"]))
+    labels = [ph.label for ph in more]
+    done = _folder(tmp_path / "done", config_mod.to_toml(cfg), summary_labels=labels, telemetry=labels,
+                   exits={k: {"plant": 0} for k in labels}, ran={ph.label: (ph.controller, ph.gain) for ph in more})
+    cfg.modal_gains.gain_margin = 1.2
+    toml = config_mod.to_toml(cfg)
+    r = resume_state(done, toml, more, 1200, 800, OPTIONS)
+    assert r.status == "conflict" and "modal_gains.gain_margin" in r.reason and "--rerun modal-gains" in r.reason
+    r = resume_state(done, toml, more, 1200, 800, OPTIONS, rerun=["modal-gains"])
+    assert r.status == "partial" and set(r.keep) == {"integrator", "integrator-g0.60", "po4ao"}
+    assert "modal-gains to run again" in r.reason
+    cfg.control.leak = 0.98
+    assert resume_state(done, config_mod.to_toml(cfg), more, 1200, 800, OPTIONS, rerun=["modal-gains"]).status == "conflict"
+    from po4ao.compose.bench import key_owner
+    assert [key_owner(k) for k in ("modal_gains.psd_segment", "predictive.history", "po4ao.ensemble",
+                                   "po4ao.episode_frames", "control.gain", "plant.seed")] == [
+        "modal-gains", "predictive", "po4ao", None, None, None]
+
+
 def test_resume_takes_a_folder_from_before_an_option_was_added_only_if_it_is_at_its_default(tmp_path):
     """A later po4ao adds config keys (off by default): a run folder written before them is still this
     bench's run when the new keys hold their defaults, not when one is set."""
@@ -309,7 +333,7 @@ def test_resume_takes_a_folder_from_before_an_option_was_added_only_if_it_is_at_
     assert resume_state(_folder(tmp_path / "old", older), toml, PHASES, 1200, 800, OPTIONS).status == "done"
     cfg.po4ao.dither_sigma = 0.01
     r = resume_state(tmp_path / "old", config_mod.to_toml(cfg), PHASES, 1200, 800, OPTIONS)
-    assert r.status == "conflict" and "po4ao.dither_sigma" in r.reason
+    assert r.status == "conflict" and "po4ao.dither_sigma" in r.reason and "--rerun po4ao" in r.reason
     # a key the folder has and this config lacks (an option since removed) is another protocol
     r = resume_state(_folder(tmp_path / "newer", toml + "\n[extra]\nkey = 1\n"), toml, PHASES, 1200, 800, OPTIONS)
     assert r.status == "conflict" and "extra.key" in r.reason
