@@ -60,22 +60,29 @@ def run_trial(args: argparse.Namespace, name: str, sets: list[str]) -> int:
 
 
 def po4ao_row(folder: Path, scenario: str) -> dict | None:
+    """PO4AO's per-seed values in a bench folder's bench.json (seeds without a residual left out),
+    and how its PO4AO ran (pacing, learner device), or None."""
     try:
-        t = json.loads((folder / "bench.json").read_text())["scenarios"][scenario]
+        b = json.loads((folder / "bench.json").read_text())
+        t = b["scenarios"][scenario]
     except (OSError, ValueError, KeyError):
         return None
     row = t["rows"].get("po4ao")
     if row is None:
         return None
-    return {"seeds": t["seeds"], "residual": row["residual_nm_rms"]["values"],
-            "ratio": row["variance_ratio_best_linear"]["values"], "frames_to_beat": row["frames_to_beat"]["values"]}
+    cols = [t["seeds"], row["residual_nm_rms"]["values"], row["variance_ratio_best_linear"]["values"],
+            row["frames_to_beat"]["values"]]
+    seeds, residual, ratio, ftb = (list(c) for c in zip(*[v for v in zip(*cols) if v[1] is not None])) or ([], [], [], [])
+    return {"seeds": seeds, "residual": residual, "ratio": ratio, "frames_to_beat": ftb,
+            "paced": b.get("bench", {}).get("paced_po4ao"), "learner_device": b.get("bench", {}).get("learner_device")}
 
 
 def compare(base: dict, trial: dict) -> dict:
     """The paired (same seed) differences trial - base of PO4AO's residual [nm] and variance ratio."""
     b = dict(zip(base["seeds"], zip(base["residual"], base["ratio"])))
-    pairs = [(r - b[s][0], q - b[s][1]) for s, r, q in zip(trial["seeds"], trial["residual"], trial["ratio"]) if s in b]
-    d_res, d_ratio = [p[0] for p in pairs], [p[1] for p in pairs]
+    pairs = [(r - b[s][0], None if q is None or b[s][1] is None else q - b[s][1])
+             for s, r, q in zip(trial["seeds"], trial["residual"], trial["ratio"]) if s in b]
+    d_res, d_ratio = [p[0] for p in pairs], [p[1] for p in pairs if p[1] is not None]
 
     def ms(x: list[float]) -> tuple[float | None, float | None]:
         return (statistics.fmean(x) if x else None, statistics.stdev(x) if len(x) > 1 else None)
@@ -102,7 +109,9 @@ def main(argv: list[str] | None = None) -> int:
     print("| scenario | option | overrides | PO4AO residual per seed [nm] | mean [nm] | paired difference [nm] (sd) "
           "| variance ratio to best linear | paired difference of the ratio (sd) | frames to beat |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for scenario in args.scenarios:
+    from po4ao.common import config as config_mod
+
+    for scenario in [config_mod.load(s).name for s in args.scenarios]:  # bench.json keys scenarios by name
         base = po4ao_row(args.base, scenario)
         for name, sets in [("base", []), *trials]:
             row = base if name == "base" else po4ao_row(args.out / name, scenario)
@@ -110,7 +119,11 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"| {scenario} | {name} | {' '.join(sets)} | not run | - | - | - | - | - |")
                 continue
             c = compare(base, row) if base is not None and name != "base" else None
-            ratio = statistics.fmean(row["ratio"])
+            if c is not None and any(row[k] != base[k] for k in ("paced", "learner_device") if None not in (row[k], base[k])):
+                print(f"# {name}: PO4AO ran paced={row['paced']} on {row['learner_device']}, the base's paced="
+                      f"{base['paced']} on {base['learner_device']}: not the same protocol", file=sys.stderr)
+            ratios = [q for q in row["ratio"] if q is not None]
+            ratio = statistics.fmean(ratios) if ratios else float("nan")
             print(f"| {scenario} | {name} | {' '.join(sets) or '(defaults)'} | {', '.join(f'{r:.2f}' for r in row['residual'])} "
                   f"| {statistics.fmean(row['residual']):.2f} | "
                   + (f"{fmt(c['d_residual_nm'][0], '+.2f')} ({fmt(c['d_residual_nm'][1])})" if c else "-")

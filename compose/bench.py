@@ -12,7 +12,12 @@ Then `po4ao.analysis.bench` writes the tables and figures at the bench folder's 
 Resumable: run again with the same --out (and the same protocol: config, frames, reference gain,
 pacing, learner device) and a run folder whose summary has every controller is not rerun; one
 interrupted keeps its phases that ran to the end with the planned controller and gain, and runs the
-rest afresh (`Experiment.run_phase` deletes a rerun phase's old checkpoint, summaries, telemetry). Ctrl-C (or SIGTERM) stops everything cleanly and exits 130; a child dying exits 1.
+rest afresh (`Experiment.run_phase` deletes a rerun phase's old checkpoint, summaries, telemetry,
+logs). `--rerun NAME` runs controllers again in finished folders; the request is kept in
+`rerun.json` at the bench folder's top until every run folder has had it, so that an interrupted
+rerun carries on when resumed (with or without --rerun) and no folder gets it twice.
+`--linear-from DIR` starts new run folders from DIR's finished linear runs. Ctrl-C (or SIGTERM)
+stops everything cleanly and exits 130; a child dying exits 1.
 """
 
 from __future__ import annotations
@@ -74,7 +79,7 @@ class BenchOptions:
     in_plant: bool = True
     """Integrator phases run as the plant's own integrator, no actor, no bus (the same residual sequence, ~2.5x the frames/s); --no-in-plant: over the bus."""
     rerun: list[str] = field(default_factory=list)
-    """Controllers to run again in the run folders that have them (after a change of their code that the config does not show; best-gain: every gain of the scan)."""
+    """Controllers to run again in the run folders that have them (after a change of their code that the config does not show; best-gain: every gain of the scan and the reference integrator); an interrupted rerun carries on when resumed."""
     linear_from: str = ""
     """An earlier bench folder whose linear controllers' finished runs a new run folder takes (same scenario, seed, frames, reference gain and config but for PO4AO's own hyperparameters, po4ao.* less episode_frames and warmup_episodes): only PO4AO runs, to try its options on the same baselines."""
 
@@ -87,6 +92,9 @@ class BenchOptions:
         unknown = [c for c in [*self.controllers, *self.rerun] if c not in ROWS]
         if unknown:
             raise ValueError(f"unknown controller {', '.join(unknown)}; expected {', '.join(ROWS)}")
+        benched = set(self.controllers) | ({INTEGRATOR} if BEST_GAIN in self.controllers else set())
+        if outside := [c for c in self.rerun if c not in benched]:
+            raise ValueError(f"--rerun {' '.join(outside)}: not among --controllers {' '.join(self.controllers)}")
         if self.train_episodes < 0 or self.eval_episodes < 1:
             raise ValueError("--train-episodes must be >= 0 and --eval-episodes >= 1")
 
@@ -255,10 +263,11 @@ def po4ao_only(key: str) -> bool:
 
 
 def linear_from(base_dir: Path, config_toml: str, planned: Sequence[Phase], frames: int, eval_from: int,
-                options: Mapping[str, Any]) -> Resume:
+                options: Mapping[str, Any], rerun: Sequence[str] = ()) -> Resume:
     """What a new run folder takes from `base_dir`, a run folder of an earlier bench: Resume('reuse',
-    keep={label: its record there}) for every planned phase without a learner, or 'conflict' with the
-    reason when `base_dir` is not the same protocol for them (see BenchOptions.linear_from)."""
+    keep={label: its record there}) for every planned phase without a learner and not in `rerun`
+    (labels that run afresh), or 'conflict' with the reason when `base_dir` is not the same protocol
+    for them (see BenchOptions.linear_from)."""
     try:
         record = json.loads((base_dir / "run.json").read_text())
         written = (base_dir / "config.toml").read_text()
@@ -275,12 +284,13 @@ def linear_from(base_dir: Path, config_toml: str, planned: Sequence[Phase], fram
     if ran != options.get("reference_gain"):
         return Resume("conflict", reason=f"--linear-from: {base_dir} ran with --reference-gain {ran} "
                       f"(this bench: {options.get('reference_gain')})")
-    linear = [ph for ph in planned if not ph.learns]
+    linear = [ph for ph in planned if not ph.learns and ph.label not in rerun]
     recs = record.get("phases", {})
     missing = [ph.label for ph in linear if not phase_finished(base_dir, recs.get(ph.label), ph)]
     if missing:
         return Resume("conflict", reason=f"--linear-from: {base_dir} has no finished run of {', '.join(missing)}")
-    keep = {ph.label: dict(recs[ph.label]) | {"reused_from": str(base_dir)} for ph in linear}
+    keep = {ph.label: dict(recs[ph.label]) | {"reused_from": recs[ph.label].get("reused_from", str(base_dir))}
+            for ph in linear}  # the folder that ran it, through any chain of reuses
     return Resume("reuse", keep, reason=f"{', '.join(keep)} taken from {base_dir}")
 
 
@@ -319,19 +329,51 @@ class Bench:
     def decisions(self) -> list[tuple[Planned, Resume]]:
         options = dataclasses.asdict(self.ropts)
         out = []
-        rerun = self.rerun_labels()
+        labels, had = self.rerun_request()
         for p in self.planned:
             toml = config_mod.to_toml(p.cfg)
+            rerun = [] if p.run_dir.name in had else labels
             r = resume_state(p.run_dir, toml, self.phases, p.frames, p.eval_from, options, rerun)
             if r.status == "new" and self.opts.linear_from:
-                r = linear_from(Path(self.opts.linear_from) / p.run_dir.name, toml, self.phases, p.frames, p.eval_from, options)
+                r = linear_from(Path(self.opts.linear_from) / p.run_dir.name, toml, self.phases, p.frames, p.eval_from,
+                                options, rerun)
             out.append((p, r))
         return out
 
+    RERUN_FILE = "rerun.json"
+    """At the bench folder's top while a --rerun has run folders left: {"labels": [...], "had": [run
+    folder names done since the request]}."""
+
+    def rerun_request(self) -> tuple[list[str], set[str]]:
+        """The rerun in force: (its phase labels, the run folders that have had it). --rerun given:
+        that one (carried on when it is the one in rerun.json, else a new one); not given: the one
+        in rerun.json, if a rerun was interrupted; else none."""
+        try:
+            state = json.loads((self.out / self.RERUN_FILE).read_text())
+            kept = (list(state["labels"]), set(state["had"]))
+        except (OSError, ValueError, KeyError, TypeError):
+            kept = None
+        asked = self.rerun_labels()
+        if asked:
+            return (asked, kept[1]) if kept is not None and kept[0] == asked else (asked, set())
+        return kept if kept is not None else ([], set())
+
+    def _note_rerun(self, labels: list[str], had: set[str]) -> None:
+        """Keep the rerun request and the folders that have had it (rerun.json; removed when all have)."""
+        path = self.out / self.RERUN_FILE
+        if not labels or {p.run_dir.name for p in self.planned} <= had:
+            path.unlink(missing_ok=True)
+            return
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps({"labels": labels, "had": sorted(had)}, indent=2) + "\n")
+        tmp.replace(path)
+
     def rerun_labels(self) -> list[str]:
-        """The phase labels of the --rerun controllers (best-gain: the scan's, the reference integrator
-        not among them unless named)."""
+        """The phase labels of the --rerun controllers (best-gain: the scan's gains and the reference,
+        which best-gain also picks from)."""
         rows = set(self.opts.rerun)
+        if BEST_GAIN in rows:
+            rows.add(INTEGRATOR)
         return [ph.label for ph in self.phases
                 if (ph.label if ph.controller != INTEGRATOR else (INTEGRATOR if ph.label == INTEGRATOR else BEST_GAIN)) in rows]
 
@@ -342,6 +384,7 @@ class Bench:
                 "frames": {p.scenario: p.frames for p in self.planned},
                 "eval_frames": {p.scenario: p.frames - p.eval_from for p in self.planned},
                 "episode_frames": {p.scenario: p.cfg.po4ao.episode_frames for p in self.planned}, "paced_po4ao": self.opts.paced,
+                "learner_device": self.opts.learner_device,
                 **({"linear_from": self.opts.linear_from} if self.opts.linear_from else {})}
 
     def write_tables(self) -> dict[str, Any]:
@@ -362,6 +405,11 @@ class Bench:
         conflicts = [f"{p.run_dir}: {r.reason}" for p, r in todo if r.status == "conflict"]
         if conflicts:
             raise ValueError("run folders of another protocol (use another --out):\n  " + "\n  ".join(conflicts))
+        labels, had = self.rerun_request()
+        if labels:
+            log.info("rerun of %s: %d of %d run folders have had it", ", ".join(labels),
+                     len(had & {p.run_dir.name for p in self.planned}), len(self.planned))
+        self._note_rerun(labels, had)
         n = len(self.labels)
         total = sum(p.frames * n for p, _ in todo)
         done = sum(p.frames * (n if r.status == "done" else len(r.keep)) for p, r in todo)
@@ -373,6 +421,8 @@ class Bench:
                 where = f"{p.scenario} seed {p.seed}"
                 if r.status == "done":
                     log.info("%s: %s is complete (%s): not rerun", where, p.run_dir, r.reason)
+                    had.add(p.run_dir.name)
+                    self._note_rerun(labels, had)
                     continue
                 if r.status == "partial":
                     log.info("%s: resuming %s: %s (%s kept)", where, p.run_dir, r.reason, ", ".join(r.keep) or "none")
@@ -397,6 +447,8 @@ class Bench:
                 if exp.run() is None:
                     return None
                 log.info("%s: run folder %s written in %.0f s", where, p.run_dir, time.monotonic() - t0)
+                had.add(p.run_dir.name)
+                self._note_rerun(labels, had)
                 self.write_tables()  # the tables so far: a long bench shows its results as it goes
         return self.write_tables()
 

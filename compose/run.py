@@ -180,10 +180,13 @@ class Experiment:
     def clear_phase(self, label: str) -> None:
         """Delete what an earlier run of phase `label` left in this folder: its learner checkpoint
         (the learner would resume from it: PO4AO trained on top of the interrupted run), the
-        services' summaries and its telemetry, so that the phase starts afresh and nothing of the
-        old run is read as the new one's."""
-        svc = self.out / "services"
+        services' summaries, logs and its telemetry, so that the phase starts afresh and nothing of
+        the old run is read as the new one's (a log is appended to: its old progress lines would be
+        read as the new run's). Unlinking, never writing: a file that `po4ao bench --linear-from`
+        hard-linked from another folder stays as it is there."""
+        svc, logs = self.out / "services", self.out / "logs"
         for path in (svc / f"learner-{label}.ckpt", *(svc / f"{s}-{label}.json" for s in self.SERVICES),
+                     *(logs / f"{s}-{label}.log" for s in self.SERVICES),
                      *svc.glob(f".learner-{label}.ckpt.*.tmp"), self.telemetry_path(label)):
             path.unlink(missing_ok=True)
 

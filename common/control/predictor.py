@@ -148,7 +148,7 @@ class LinearPredictor:
     """Predicted modes whose lambda was raised [-]."""
     stable: bool = True
     """The loop with this predictor is stable down to the minimum sensor response (False: it was not,
-    even with every lambda raised MAX_RAISES times; the controller then does not use it)."""
+    even with the lambdas raised MAX_RAISES times; the controller then does not use it)."""
 
     def __post_init__(self) -> None:
         m = self.F.shape[0]
@@ -292,9 +292,11 @@ def fit_predictor(segments: list[np.ndarray], history: int, delay: int, regresso
 
     segments: runs of consecutive clean POL frames, each (T, m) [nm]; regularisation: candidate
     Tikhonov weights lambda relative to the (unit) mean feature power, one is fixed, several are
-    chosen per predicted mode on the held-out split; min_response > 0: every lambda is raised 10x
-    at a time (up to 4 times) until the loop the command law (gain, leak) closes through the POL is
-    stable for sensor responses down to it (`pol_loop_radius`); None when there are too few samples."""
+    chosen per predicted mode on the held-out split; min_response > 0: lambda is raised 10x at a
+    time (up to MAX_RAISES times) until the loop the command law (gain, leak) closes through the POL
+    is stable for sensor responses down to it: per mode, only where that mode's own loop needs it
+    ('modal', `modal_loop_radius`), or every lambda together ('eof', `pol_loop_radius`); None when
+    there are too few samples."""
     n, d = int(history), int(delay)
     if regressor not in REGRESSORS:
         raise ValueError(f"regressor must be one of {REGRESSORS}, not {regressor!r}")

@@ -284,7 +284,7 @@ def test_resume_decisions(tmp_path):
 
 def test_rerun_runs_the_named_phases_again_in_a_finished_folder_and_keeps_the_rest(tmp_path):
     """--rerun (a controller's code changed; its config did not): a complete folder becomes partial
-    without that phase; best-gain names the scan's gains, not the reference integrator."""
+    without that phase; best-gain names the scan's gains and the reference integrator."""
     toml = config_mod.to_toml(config_mod.load("tiny"))
     done = _folder(tmp_path / "done", toml)
     r = resume_state(done, toml, PHASES, 1200, 800, OPTIONS, rerun=["po4ao"])
@@ -292,11 +292,38 @@ def test_rerun_runs_the_named_phases_again_in_a_finished_folder_and_keeps_the_re
     assert resume_state(done, toml, PHASES, 1200, 800, OPTIONS, rerun=["predictive"]).status == "done"  # not in it
     from po4ao.compose.bench import Bench
     bench = Bench(BenchOptions(scenarios=["tiny"], seeds=1, gain_scan=[0.6], rerun=["best-gain"]), tmp_path, [])
-    assert bench.rerun_labels() == ["integrator-g0.60"]
+    assert bench.rerun_labels() == ["integrator", "integrator-g0.60"]  # best-gain picks among both
     bench.opts.rerun = ["integrator", "modal-gains"]
     assert bench.rerun_labels() == ["integrator", "modal-gains"]
     with pytest.raises(ValueError, match="unknown controller"):
         BenchOptions(rerun=["pid"]).check()
+    with pytest.raises(ValueError, match="not among --controllers"):
+        BenchOptions(controllers=["integrator", "po4ao"], rerun=["predictive"]).check()
+    BenchOptions(controllers=["best-gain", "po4ao"], rerun=["integrator"]).check()  # best-gain runs the reference
+
+
+def test_an_interrupted_rerun_carries_on_without_rerunning_the_folders_that_had_it(tmp_path):
+    """rerun.json keeps the request: resumed with or without --rerun, only the folders that have
+    not had it get it; once all have, the file is gone and a plain resume reruns nothing."""
+    from po4ao.compose.bench import Bench
+
+    sets = ["po4ao.episode_frames=100", "po4ao.warmup_episodes=2"]  # (2 + 6 + 4) x 100 = 1200 frames, eval from 800
+    for seed in (1, 2):
+        _folder(tmp_path / f"tiny-seed{seed}", config_mod.to_toml(config_mod.load("tiny", [*sets, f"plant.seed={seed}"])))
+
+    def bench(rerun):
+        return Bench(BenchOptions(scenarios=["tiny"], seeds=2, controllers=["integrator", "best-gain", "po4ao"],
+                                  gain_scan=[0.6], train_episodes=6, eval_episodes=4, rerun=rerun), tmp_path, sets)
+
+    b = bench(["po4ao"])
+    assert [r.status for _, r in b.decisions()] == ["partial", "partial"]
+    b._note_rerun(["po4ao"], {"tiny-seed1"})  # as Bench.run leaves it, stopped after seed 1
+    for again in (bench([]), bench(["po4ao"])):
+        assert [(p.run_dir.name, r.status) for p, r in again.decisions()] == [("tiny-seed1", "done"), ("tiny-seed2", "partial")]
+    bench([])._note_rerun(["po4ao"], {"tiny-seed1", "tiny-seed2"})
+    assert not (tmp_path / "rerun.json").exists()
+    assert [r.status for _, r in bench([]).decisions()] == ["done", "done"]
+    assert [r.status for _, r in bench(["po4ao"]).decisions()] == ["partial", "partial"]  # a new request
 
 
 def test_a_controllers_own_settings_changed_rerun_that_controller_when_asked_and_keep_the_rest(tmp_path):
@@ -364,6 +391,9 @@ def test_linear_from_takes_the_linear_phases_of_a_run_that_differs_only_in_po4ao
     assert r.status == "conflict" and "no finished run of integrator-g0.60" in r.reason
     assert linear_from(tmp_path / "absent", toml, PHASES, 1200, 800, OPTIONS).status == "conflict"
     assert po4ao_only("po4ao.bootstrap") and not po4ao_only("control.gain") and not po4ao_only("po4ao.episode_frames")
+    # a phase named by --rerun is not taken: it runs afresh
+    r = linear_from(base, toml, PHASES, 1200, 800, OPTIONS, rerun=["integrator-g0.60"])
+    assert r.status == "reuse" and set(r.keep) == {"integrator"}
 
 
 def test_take_phases_links_the_telemetry_summaries_and_logs_of_the_phases_named(tmp_path):
@@ -377,6 +407,14 @@ def test_take_phases_links_the_telemetry_summaries_and_logs_of_the_phases_named(
     assert sorted(str(p.relative_to(new)) for p in new.rglob("*") if p.is_file()) == [
         "logs/plant-integrator.log", "services/plant-integrator.json", "telemetry/integrator.h5"]
     assert (new / "telemetry/integrator.h5").read_text() == "telemetry/integrator.h5"
+    assert (new / "telemetry/integrator.h5").stat().st_ino == (base / "telemetry/integrator.h5").stat().st_ino
+    # the phase run again in the new folder: its files there are unlinked, the base's stay as they were
+    import po4ao.compose.run as run_mod
+
+    before = {f: (f.stat().st_mtime_ns, f.read_text()) for f in base.rglob("*") if f.is_file()}
+    run_mod.Experiment(config_mod.load("tiny"), RunOptions(), new, progress=False).clear_phase("integrator")
+    assert not [f for f in new.rglob("*") if f.is_file()]
+    assert {f: (f.stat().st_mtime_ns, f.read_text()) for f in base.rglob("*") if f.is_file()} == before
 
 
 @pytest.mark.parametrize("option, value, named", [
