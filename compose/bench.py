@@ -440,6 +440,7 @@ class Bench:
                     bar.update(frames)
                     bar.set_postfix_str(f"{where}, {label}: {text}", refresh=False)
 
+                self.results.pop(p.run_dir, None)  # read before it ran again (an earlier folder's tables): stale
                 exp = Experiment(p.cfg, self.ropts, p.run_dir, progress=False, argv=self.argv, on_frames=tick, keep=r.keep)
                 if self.stop is not None:
                     exp.stop = self.stop

@@ -553,3 +553,32 @@ def test_the_bench_hears_every_frame_of_a_phase_once_with_its_own_bar_off():
 
     exp._follow(Phase("integrator", "integrator", 0.4), Plant(), Children(), Watch())
     assert heard == [("integrator", 100), ("integrator", 150), ("integrator", 650), ("integrator", exp.frames - 900)]
+
+
+def test_the_tables_read_a_folder_again_after_it_ran_not_what_an_earlier_table_read(tmp_path, monkeypatch):
+    """The tables written after seed 1 read seed 2's old summary; seed 2 then runs again: the final
+    tables hold its new result."""
+    import po4ao.compose.bench as bench_mod
+
+    sets = ["po4ao.episode_frames=100", "po4ao.warmup_episodes=2"]
+    for seed in (1, 2):
+        _folder(tmp_path / f"tiny-seed{seed}", config_mod.to_toml(config_mod.load("tiny", [*sets, f"plant.seed={seed}"])))
+        (tmp_path / f"tiny-seed{seed}" / "summary.json").write_text(json.dumps({"v": "old"}))
+
+    class FakeExperiment:
+        def __init__(self, cfg, opts, out, **kw):
+            self.out = out
+
+        def run(self):
+            (self.out / "summary.json").write_text(json.dumps({"v": "new"}))
+            return {}
+
+    written = []
+    monkeypatch.setattr(bench_mod, "Experiment", FakeExperiment)
+    monkeypatch.setattr(bench_mod, "load_run", lambda run_dir, out: json.loads((run_dir / "summary.json").read_text())["v"])
+    monkeypatch.setattr(bench_mod, "write_bench", lambda out, done, meta, rows: written.append(list(done)) or {})
+    b = bench_mod.Bench(BenchOptions(scenarios=["tiny"], seeds=2, controllers=["integrator", "best-gain", "po4ao"],
+                                     gain_scan=[0.6], train_episodes=6, eval_episodes=4, rerun=["po4ao"]),
+                        tmp_path, sets, progress=False)
+    b.run()
+    assert written[0] == ["new", "old"] and written[-1] == ["new", "new"], written
