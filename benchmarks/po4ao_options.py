@@ -70,9 +70,11 @@ def po4ao_row(folder: Path, scenario: str) -> dict | None:
     row = t["rows"].get("po4ao")
     if row is None:
         return None
-    cols = [t["seeds"], row["residual_nm_rms"]["values"], row["variance_ratio_best_linear"]["values"],
-            row["frames_to_beat"]["values"]]
-    seeds, residual, ratio, ftb = (list(c) for c in zip(*[v for v in zip(*cols) if v[1] is not None])) or ([], [], [], [])
+    per_seed = [v for v in zip(t["seeds"], row["residual_nm_rms"]["values"], row["variance_ratio_best_linear"]["values"],
+                               row["frames_to_beat"]["values"]) if v[1] is not None]
+    if not per_seed:
+        return None
+    seeds, residual, ratio, ftb = (list(c) for c in zip(*per_seed))
     return {"seeds": seeds, "residual": residual, "ratio": ratio, "frames_to_beat": ftb,
             "paced": b.get("bench", {}).get("paced_po4ao"), "learner_device": b.get("bench", {}).get("learner_device")}
 
