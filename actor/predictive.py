@@ -12,12 +12,24 @@ kept v_(t-1)); g_p = 1 is dead-beat. Phases: 'integrator' (control.gain) for
 next episode boundary, 'predictive'; refitted every `predictive.refit_episodes` from the newest
 `predictive.window_frames`. The fit takes only runs of consecutive frames whose commands the DM
 took as answered. No replay is shipped and no policy is accepted.
+
+Divergence guard (as PO4AO's): when the observation power or the command step's power (v_t - v_(t-1)) exceeds
+`predictive.guard_factor` x its reference for `guard_frames` consecutive frames the predictor
+answered, the integrator answers the rest of the episode, and those frames stay out of the fits.
+References: the median powers of the last `guard_reference_episodes` episodes not guarded. Why: a POL
+predictor assumes the sensor's response it was fitted at; when the pyramid's optical gain drops below
+the fit's stability margin (a seeing or vibration transient), the command leaks back into the
+predictor's input and runs away within tens of frames, on a modal mix the sensor barely sees, until
+the sensor saturates and cannot bring it back. The command's step grows first (on the bench's
+telemetry, 20 frames before the command's power and 30 before the observation's, with no false
+trips on runs that did not diverge).
 """
 
 from __future__ import annotations
 
 import logging
 import threading
+from collections import deque
 
 import numpy as np
 
@@ -38,8 +50,7 @@ NAME = "predictive"
 class PredictiveRunner(NoLearning):
     """The predictive controller behind the `po4ao.actor.runner.Runner` protocol (see the module)."""
 
-    guard_reason = ""
-    suspended_version = 0
+    suspended_version = 0  # the guard keeps no fit out: the predictor answers again from the next episode
 
     def __init__(self, cfg: config_mod.Config, mask: np.ndarray, modal_basis: np.ndarray, n_controlled: int,
                  background: bool = True):
@@ -64,6 +75,14 @@ class PredictiveRunner(NoLearning):
         """The predictor in the loop (None: the integrator phase)."""
         self.episode = 0
         self.guard_events = 0
+        """Times the divergence guard handed the rest of an episode to the integrator [-]."""
+        self.guard_reason = ""
+        """Why the guard last fired ('' before)."""
+        self._guarded = False  # the guard fired in this episode: the integrator answers to its end
+        self._over = 0  # consecutive predictor frames above the guard's threshold
+        self._powers: deque[tuple[float, float]] = deque(maxlen=p.guard_reference_episodes)
+        self._reference: tuple[float, float] | None = None  # median (obs, command step) powers; None before an episode
+        self._episode_power = np.zeros(2)  # this episode's sums of per-frame (obs, command step) power
         self.answered_by = "integrator"
         self.answered_version = 0
         self.fits = 0
@@ -120,7 +139,7 @@ class PredictiveRunner(NoLearning):
             self.pol.reset()  # a new plant session: its frame numbers are new
         np.matmul(self.Mp, obs.applied_command.astype(np.float64), out=self._u_prev)
         if obs.applied_source != "none":
-            clean = missed == 0 and self.dm.flag in (FLAG_POLICY, FLAG_INTEGRATOR)
+            clean = missed == 0 and self.dm.flag in (FLAG_POLICY, FLAG_INTEGRATOR) and not self._guarded
             self.pol.command(t - 1, self._u_prev, clean)
         y = self.pol.residual(t, self.Mp @ obs.obs.astype(np.float64))
         self.lags.push(t, y)
@@ -129,16 +148,20 @@ class PredictiveRunner(NoLearning):
         self._follow(obs)
         previous = obs.applied_command.astype(np.float64)
         pred = self.predictor
-        if pred is not None and self.lags.full:
+        o = obs.obs.astype(np.float64)
+        if pred is not None and self.lags.full and not self._guarded:
             partial = self._partial if self._partial_for == obs.frame else None
             w_hat = pred.predict(self.lags.h, partial)
             v = leaky_command(previous, self.M @ (-self.hp.gain * (w_hat + self._u_prev)), self.leak)
             self.dm.answered(FLAG_POLICY)
             self.answered_by, self.answered_version = NAME, self._version
-        else:  # the integrator phase, or a history restarting after a gap
-            v = integrator_step(previous, obs.obs.astype(np.float64), self.gain, self.leak)
+            power = self._power(o, v - previous)
+            self._guard(power)
+        else:  # the integrator phase, a history restarting after a gap, or the guard's rest of the episode
+            v = integrator_step(previous, o, self.gain, self.leak)
             self.dm.answered(FLAG_INTEGRATOR)
             self.answered_by, self.answered_version = "integrator", 0
+            self._power(o, v - previous)
         self._in_episode += 1
         if self._in_episode == self.episode_frames:
             self._in_episode = 0
@@ -157,9 +180,35 @@ class PredictiveRunner(NoLearning):
         self._partial_for = self.lags.frame + 1
         return True
 
+    # -- the guard ------------------------------------------------------------------------------------
+    def _power(self, o: np.ndarray, dv: np.ndarray) -> tuple[float, float]:
+        """(observation, command step) power of this frame, added to the episode's sums [units^2]."""
+        power = (float(o @ o) / len(o), float(dv @ dv) / len(dv))
+        self._episode_power += power
+        return power
+
+    def _guard(self, power: tuple[float, float]) -> None:
+        """One predictor frame's powers against the references: the guard fires after guard_frames in a row above."""
+        factor, ref = self.hp.guard_factor, self._reference
+        if factor <= 0.0 or ref is None:
+            return
+        above = [i for i in (1, 0) if power[i] > factor * ref[i]]  # the command step first: it grows first
+        self._over = self._over + 1 if above else 0
+        if self._over >= self.hp.guard_frames:
+            i = above[0]
+            self.guard_reason = (f"{('observation', 'command step')[i]} power {power[i]:.3g} above {factor:g} x the "
+                                 f"reference {ref[i]:.3g} for {self._over} frames")
+            self._guarded, self._over = True, 0
+            self.guard_events += 1
+
     # -- episodes and fits ---------------------------------------------------------------------------
     def _boundary(self) -> None:
-        """An episode closed: swap in a finished fit, start one when due."""
+        """An episode closed: the guard's references, swap in a finished fit, start one when due."""
+        if not self._guarded:
+            self._powers.append(tuple(self._episode_power / self.episode_frames))
+            self._reference = tuple(np.median(np.array(self._powers), axis=0))
+        self._guarded, self._over = False, 0
+        self._episode_power[:] = 0.0
         self.episode += 1
         if self._ready is not None:
             self.predictor, self._version = self._ready

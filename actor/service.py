@@ -303,10 +303,16 @@ class ActorService:
                  self.runner.switches)
 
     def _log_guard(self, frame: int) -> None:
-        r = self.runner.runner("po4ao") or self.runner  # the guard's runner: episodes in its numbering
-        log.warning("divergence guard at frame %d: %s; the integrator runs the rest of episode %d and policy "
-                    "version %d stays out of the loop until a newer one trained on episode %d arrives (guard events: %d)",
-                    frame, r.guard_reason, r.episode, r.suspended_version, r.episode, r.guard_events)
+        # the guard that fired is the one of the runner in the loop: its episodes in its numbering
+        r = self.runner.runner(self.runner.in_loop) or self.runner
+        if self.runner.in_loop == "po4ao":
+            log.warning("divergence guard at frame %d: %s; the integrator runs the rest of episode %d and policy "
+                        "version %d stays out of the loop until a newer one trained on episode %d arrives (guard events: %d)",
+                        frame, r.guard_reason, r.episode, r.suspended_version, r.episode, r.guard_events)
+        else:
+            log.warning("divergence guard at frame %d: %s; the integrator runs the rest of episode %d, %s answers "
+                        "again from the next (guard events: %d)", frame, r.guard_reason, r.episode, self.runner.in_loop,
+                        r.guard_events)
 
     # -- status -----------------------------------------------------------------------------------
     def status(self, last: int | None = STATUS_WINDOW) -> dict[str, float]:

@@ -122,8 +122,8 @@ class SwitchingRunner:
 
     @property
     def guard_events(self) -> int:
-        """PO4AO's guard events (the only runner with a guard; 0 without one) [-]."""
-        return self._po4ao.guard_events if self._po4ao is not None else 0
+        """Guard events of every runner built (PO4AO's and the predictor's guards; the others have none) [-]."""
+        return sum(r.guard_events for r in tuple(self._runners.values()))
 
     # -- the Runner's other members ------------------------------------------------------------------
     @property
@@ -142,7 +142,8 @@ class SwitchingRunner:
 
     @property
     def guard_reason(self) -> str:
-        return self._po4ao.guard_reason if self._po4ao is not None else ""
+        """Why the guard of the runner in the loop last fired ('' if it has not)."""
+        return self._active.guard_reason
 
     @property
     def suspended_version(self) -> int:

@@ -201,6 +201,12 @@ class PredictiveConfig:
     """Predictor gain g_p of v_t = leak v_(t-1) - g_p (w_hat_(t+d) + v_(t-1)) in the controlled modes (1: dead-beat) [-]."""
     min_response: float = 0.6
     """Lowest sensor response (optical gain) the loop must stay stable at: lambda is raised until it does (0: no check) [-]."""
+    guard_factor: float = 5.0
+    """Divergence guard: the integrator for the rest of the episode when the observation power or the command step's (v_t - v_(t-1)) exceeds this x its reference (0: no guard) [-]."""
+    guard_frames: int = 5
+    """... for this many consecutive frames the predictor answered [frames]."""
+    guard_reference_episodes: int = 5
+    """The guard's references are the median observation and command-step powers of this many recent episodes that were not guarded [episodes]."""
 
 
 @dataclass
@@ -377,6 +383,8 @@ class Config:
             raise ConfigError("predictive: window_frames must hold 2 (history + loop.delay_frames) frames; holdout_fraction in [0, 1)")
         if not q.regularisation or min(q.regularisation) <= 0.0 or not 0.0 < q.gain <= 1.5 or not 0.0 <= q.min_response < 1.0:
             raise ConfigError("predictive: regularisation needs one or more weights > 0; gain in (0, 1.5]; min_response in [0, 1)")
+        if q.guard_factor < 0.0 or q.guard_frames < 1 or q.guard_reference_episodes < 1:
+            raise ConfigError("predictive: guard_factor must be >= 0, guard_frames and guard_reference_episodes >= 1")
         mg = self.modal_gains  # the optimised-modal-gain integrator
         if mg.tuning_episodes < 1 or mg.retune_episodes < 0:
             raise ConfigError("modal_gains: tuning_episodes must be >= 1 and retune_episodes >= 0")

@@ -27,8 +27,11 @@ class ModalLoop:
     (not orthonormal); the residual r_t = w_t + u_(t-d) is the truth. `skip`: Obs the runner only
     observes (the DM holds), `lost`: Obs that never reach it (the DM holds)."""
 
-    def __init__(self, w: np.ndarray, n_act: int = 12, gamma: float = 1.0, noise: float = 0.0, seed: int = 0):
+    def __init__(self, w: np.ndarray, n_act: int = 12, gamma: float = 1.0, noise: float = 0.0, seed: int = 0,
+                 gamma_at=None):
+        """gamma_at(t): the sensor's response at frame t (default: gamma at every frame)."""
         self.w, self.gamma, self.noise = w, gamma, noise
+        self.gamma_at = gamma_at or (lambda t: self.gamma)
         rng = np.random.default_rng(seed)
         self.M = 0.01 * rng.standard_normal((n_act, w.shape[1]))  # small: commands stay within the stroke
         self.Mp = np.linalg.pinv(self.M)
@@ -44,7 +47,7 @@ class ModalLoop:
         for t in range(frames):
             dm = taken[t - D] if t >= D else np.zeros(n_act, np.float32)
             res[t] = self.w[t] + self.Mp @ dm
-            o = self.M @ (self.gamma * res[t] + self.noise * self.rng.standard_normal(m))
+            o = self.M @ (self.gamma_at(t) * res[t] + self.noise * self.rng.standard_normal(m))
             prev = taken[t - 1] if t else np.zeros(n_act, np.float32)
             source = "none" if t == 0 else ("actor" if answered[t - 1] == t - 1 else "held")
             obs = msg.Obs(loop="t", session="p", frame=t, obs=o.astype(np.float32), residual_nm=0.0, safe_mode=False,
@@ -291,6 +294,33 @@ def test_with_a_sensor_response_of_0_7_the_margin_keeps_the_loop_within_35_perce
 
 
 # -- the runner --------------------------------------------------------------------------------------
+def test_a_response_drop_below_the_margin_runs_the_predictor_away_and_the_guard_hands_the_episode_to_the_integrator():
+    """The sensor's response falls from 1 to 0.1 for 300 frames mid-episode (the pyramid's optical gain
+    in a seeing transient), far below the 0.6 the fit is kept stable at. Without the guard the command
+    runs away within ~10 frames (the POL then holds 0.9 of it) to the DM's stroke, and the episode's
+    residual is >100x the steady loop's; with it the guard fires on the command step's power within 30
+    frames, the integrator answers the rest of the episode (its residual <1/5 of the unguarded one's),
+    and the predictor answers again from the next episode, as well as before the drop."""
+    frames, drop = 6 * EPISODE, range(4 * EPISODE + 100, 4 * EPISODE + 400)
+    w = _sines(frames)
+    runs = {}
+    for factor in (0.0, 5.0):
+        runner = PredictiveRunner(_cfg("control.gain=0.4", f"predictive.guard_factor={factor}"), np.ones(12, bool),
+                                  ModalLoop(w).M, w.shape[1], background=False)
+        by: list[str] = []
+        r = ModalLoop(w, noise=1e-3, gamma_at=lambda t: 0.1 if t in drop else 1.0).run(
+            runner, frames, on_frame=lambda t, runner=runner, by=by: by.append(runner.answered_by))
+        runs[factor] = ([float(np.sqrt(np.mean(e ** 2))) for e in r.reshape(6, EPISODE, -1)], runner, by)
+    (bare, unguarded, _), (rms, runner, by) = runs[0.0], runs[5.0]
+    steady = rms[3]
+    assert unguarded.guard_events == 0 and bare[4] > 100 * steady, (bare, steady)
+    assert runner.guard_events == 1 and runner.guard_reason.startswith("command step power"), runner.guard_reason
+    fired = next(t for t in drop if by[t] == "integrator")
+    assert fired < drop.start + 30 and set(by[fired: 5 * EPISODE]) == {"integrator"}
+    assert rms[4] < bare[4] / 5, (rms, bare)
+    assert set(by[5 * EPISODE + 10:]) == {"predictive"} and rms[5] < 1.2 * steady, (rms, steady)
+
+
 def test_runner_fits_on_its_thread_only_clean_frames_and_swaps_at_the_next_boundary():
     """Two integrator episodes with two Obs skipped and one lost, a fit on its thread from the clean
     runs only (a known count), the predictor in the loop from the next boundary, not before."""
