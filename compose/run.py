@@ -72,7 +72,7 @@ class RunOptions:
     reference_gain: float = 0.4
     """Gain of the reference integrator (the paper's on-sky setting) [-]."""
     gain_scan: list[float] = field(default_factory=list)
-    """Extra integrator gains to run, besides the reference (--gain-scan alone: 0.2 0.3 0.5 0.6 0.7 0.8) [-]."""
+    """Extra integrator gains to run, besides the reference (--gain-scan alone: 0.2 0.3 0.5 0.6 0.7 0.8 0.9) [-]."""
     controllers: list[str] = field(default_factory=list)
     """Actor controllers to run, in this order (integrator: with its gain scan; modal-gains, predictive, po4ao); default: integrator, po4ao."""
     skip_integrator: bool = False
@@ -93,7 +93,7 @@ class RunOptions:
     """Integrator phases run as the plant's own integrator, no actor, no bus (the same residual sequence, ~2.5x the frames/s; lockstep, no fault injection); --no-in-plant: over the bus."""
 
 
-DEFAULT_SCAN = [0.2, 0.3, 0.5, 0.6, 0.7, 0.8]
+DEFAULT_SCAN = [0.2, 0.3, 0.5, 0.6, 0.7, 0.8, 0.9]
 
 
 @dataclass
