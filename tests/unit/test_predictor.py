@@ -8,6 +8,7 @@ import pytest
 
 from po4ao.actor.predictive import PredictiveRunner
 from po4ao.actor.runner import IntegratorRunner, Runner
+from po4ao.actor.switching import SwitchingRunner
 from po4ao.common import config
 from po4ao.common.control.predictor import LagVector, PseudoOpenLoop, fit_predictor, modal_loop_radius, pol_loop_radius
 from po4ao.common.transport import messages as msg
@@ -305,9 +306,10 @@ def test_a_response_drop_below_the_margin_runs_the_predictor_away_and_the_guard_
     w = _sines(frames)
     runs = {}
     for factor in (0.0, 5.0):
-        runner = PredictiveRunner(_cfg("control.gain=0.4", f"predictive.guard_factor={factor}"), np.ones(12, bool),
-                                  ModalLoop(w).M, w.shape[1], background=False)
-        by: list[str] = []
+        cfg = _cfg("control.gain=0.4", f"predictive.guard_factor={factor}")
+        runner = PredictiveRunner(cfg, np.ones(12, bool), ModalLoop(w).M, w.shape[1], background=False)
+        runner = SwitchingRunner(runner, "predictive", lambda name: None, cfg, learning=False, background=False)
+        by: list[str] = []  # as in the actor: the switching runner in the loop, its guard seen through it
         r = ModalLoop(w, noise=1e-3, gamma_at=lambda t: 0.1 if t in drop else 1.0).run(
             runner, frames, on_frame=lambda t, runner=runner, by=by: by.append(runner.answered_by))
         runs[factor] = ([float(np.sqrt(np.mean(e ** 2))) for e in r.reshape(6, EPISODE, -1)], runner, by)
@@ -315,10 +317,11 @@ def test_a_response_drop_below_the_margin_runs_the_predictor_away_and_the_guard_
     steady = rms[3]
     assert unguarded.guard_events == 0 and bare[4] > 100 * steady, (bare, steady)
     assert runner.guard_events == 1 and runner.guard_reason.startswith("command step power"), runner.guard_reason
+    assert runner.runner("predictive").guard_events == 1 and runner.counters["rows_integrator"] > 2 * EPISODE
     fired = next(t for t in drop if by[t] == "integrator")
     assert fired < drop.start + 30 and set(by[fired: 5 * EPISODE]) == {"integrator"}
     assert rms[4] < bare[4] / 5, (rms, bare)
-    assert set(by[5 * EPISODE + 10:]) == {"predictive"} and rms[5] < 1.2 * steady, (rms, steady)
+    assert set(by[5 * EPISODE + 10:]) == {"predictive"} and runner.phase == "predictive" and rms[5] < 1.2 * steady
 
 
 def test_runner_fits_on_its_thread_only_clean_frames_and_swaps_at_the_next_boundary():
