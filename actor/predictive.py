@@ -82,7 +82,7 @@ class PredictiveRunner(NoLearning):
         self._over = 0  # consecutive predictor frames above the guard's threshold
         self._powers: deque[tuple[float, float]] = deque(maxlen=p.guard_reference_episodes)
         self._reference: tuple[float, float] | None = None  # median (obs, command step) powers; None before an episode
-        self._episode_power = np.zeros(2)  # this episode's sums of per-frame (obs, command step) power
+        self._obs_power = self._step_power = 0.0  # this episode's sums of per-frame obs and command-step power
         self.answered_by = "integrator"
         self.answered_version = 0
         self.fits = 0
@@ -184,7 +184,8 @@ class PredictiveRunner(NoLearning):
     def _power(self, o: np.ndarray, dv: np.ndarray) -> tuple[float, float]:
         """(observation, command step) power of this frame, added to the episode's sums [units^2]."""
         power = (float(o @ o) / len(o), float(dv @ dv) / len(dv))
-        self._episode_power += power
+        self._obs_power += power[0]
+        self._step_power += power[1]
         return power
 
     def _guard(self, power: tuple[float, float]) -> None:
@@ -205,10 +206,10 @@ class PredictiveRunner(NoLearning):
     def _boundary(self) -> None:
         """An episode closed: the guard's references, swap in a finished fit, start one when due."""
         if not self._guarded:
-            self._powers.append(tuple(self._episode_power / self.episode_frames))
+            self._powers.append((self._obs_power / self.episode_frames, self._step_power / self.episode_frames))
             self._reference = tuple(np.median(np.array(self._powers), axis=0))
         self._guarded, self._over = False, 0
-        self._episode_power[:] = 0.0
+        self._obs_power = self._step_power = 0.0
         self.episode += 1
         if self._ready is not None:
             self.predictor, self._version = self._ready

@@ -317,8 +317,10 @@ def test_a_response_drop_below_the_margin_runs_the_predictor_away_and_the_guard_
     steady = rms[3]
     assert unguarded.guard_events == 0 and bare[4] > 100 * steady, (bare, steady)
     assert runner.guard_events == 1 and runner.guard_reason.startswith("command step power"), runner.guard_reason
-    assert runner.runner("predictive").guard_events == 1 and runner.counters["rows_integrator"] > 2 * EPISODE
     fired = next(t for t in drop if by[t] == "integrator")
+    # the integrator answered exactly the rest of the guarded episode beyond what it answers unguarded
+    extra = runner.counters["rows_integrator"] - unguarded.counters["rows_integrator"]
+    assert runner.runner("predictive").guard_events == 1 and extra == 5 * EPISODE - fired, (extra, fired)
     assert fired < drop.start + 30 and set(by[fired: 5 * EPISODE]) == {"integrator"}
     assert rms[4] < bare[4] / 5, (rms, bare)
     assert set(by[5 * EPISODE + 10:]) == {"predictive"} and runner.phase == "predictive" and rms[5] < 1.2 * steady
