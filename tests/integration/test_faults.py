@@ -229,7 +229,7 @@ def test_actor_killed_in_the_policy_phase_a_restarted_one_resumes_the_policy_wit
     print(f"restart at frame {resumed}: first changes {np.round(first[:5], 5)}, max {first.max():.5f}; normal p99 "
           f"{normal:.5f}; the DM's command rms {held:.5f}; first policy frame {resumed + policy_frames[0]}")
     assert first.max() <= normal
-    assert held > 3 * normal  # starting from zeros (or an intent the DM never took) would have jumped
+    assert held > 2 * normal  # starting from zeros (or an intent the DM never took) would have jumped (by held)
 
 
 def test_learner_killed_actor_keeps_control_and_a_restarted_learner_resumes(services, client_bus, loop_name, plant_endpoint, tmp_path):

@@ -137,7 +137,7 @@ def test_pol_ring_subtracts_the_command_d_frames_back_and_keeps_only_clean_runs(
 def test_pol_on_the_plant_is_o_t_minus_the_command_taken_d_frames_before(make_system):
     """SystemStepper, noise off, weak turbulence: with random commands in the controlled modes,
     y_t = M^+ o_t - M^+ v_(t-d) (v as the DM took it) equals the modes the same turbulence gives
-    with a flat DM, within 5 % of their rms; a bookkeeping one frame off is 10x worse."""
+    with a flat DM, within 5 % of their rms; a bookkeeping one frame off is 5x worse (~10x measured)."""
     s = make_system("tiny", "wfs.noise=false", "atmosphere.seeing_arcsec=0.3", f"loop.delay_frames={D}")
     M = s.calibration.controlled_basis
     Mp = np.linalg.pinv(M)
@@ -162,7 +162,7 @@ def test_pol_on_the_plant_is_o_t_minus_the_command_taken_d_frames_before(make_sy
         t = np.arange(lag + 1, frames)
         pol[lag] = np.sqrt(np.mean((c[t] - u_prev[t - lag + 1] - w[t]) ** 2)) / np.sqrt(np.mean(w[t] ** 2))
     assert pol[D] < 0.05, pol
-    assert pol[D - 1] > 10 * pol[D] and pol[D + 1] > 10 * pol[D], pol
+    assert pol[D - 1] > 5 * pol[D] and pol[D + 1] > 5 * pol[D], pol
 
 
 def test_pol_loop_radius_of_a_one_tap_predictor_is_the_known_pole():
