@@ -77,6 +77,8 @@ class CompiledPolicy:
         if p.arch.get("mask_index") != self.arch.get("mask_index") or p.w_now.shape[0] != self.f \
                 or p.w_act.shape[1] != 9 * self.k:
             raise ValueError("the policy's architecture differs from this CompiledPolicy's")
+        if p.modal_branch:
+            raise ValueError("the CompiledPolicy has no modal branch: run such a policy on the python path (FastPolicy)")
         np_ = lambda t: t.detach().numpy()  # noqa: E731
         n_act, m = p.q.shape
         thin = modal_filter_thin_compiled(n_act, m, self.bf16)

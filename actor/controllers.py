@@ -60,6 +60,8 @@ class PO4AOController:
         self.path = path or choose("python" if winograd else "auto", "fp32")
         if self.path.kind == "reference":
             fast = False
+        if self.arch.get("modal_branch") and self.path.kind in ("compiled", "cuda"):
+            self.path = InferencePath("python", "fp32", f"the {self.path.kind} path has no modal branch (option modal_branch)")
         self.k = arch["history"]
         n = arch["n_across"]
         self.index = torch.as_tensor(arch["mask_index"], dtype=torch.long)

@@ -237,6 +237,8 @@ class CudaGraphPolicy:
         if p.arch.get("mask_index") != self.arch.get("mask_index") or p.w_now.shape[0] != self.f \
                 or p.w_act.shape[1] != 9 * self.k:
             raise ValueError("the policy's architecture differs from this CudaGraphPolicy's")
+        if p.modal_branch:
+            raise ValueError("the CudaGraphPolicy has no modal branch: run such a policy on the python path (FastPolicy)")
         src = {"w_now": p.w_now, "w_obs": p.w_obs, "w_act": p.w_act, "b1": p.b1, "w2": p.w2,
                "b2_col": p.b2_col, "w3": p.w3}
         src.update({"qt": p.qt, "q_scaled": p.q_scaled} if p.thin else {"out_mv": p.out_mv})

@@ -81,7 +81,7 @@ class EpisodeRunner:
         self.leak = cfg.control.leak
         self.k = int(hp.history)
         self.n_act = n_act = int(np.asarray(mask).sum())
-        self.arch = make_arch(mask, hp.history, hp.filters, hp.action_clip)
+        self.arch = make_arch(mask, hp.history, hp.filters, hp.action_clip, hp.modal_branch)
         self.modal_q = modal_projection(modal_basis, n_controlled)  # the modal filter is Q Q^T
         self.integrator = IntegratorController(cfg.control.gain)
         self.po4ao = PO4AOController(self.arch, fast=fast, path=path)

@@ -125,6 +125,14 @@ class PackedPolicy:
             self.modal = (f"modal filter thin {n_act}x{m} + {m}x{n_act}" if self.thin
                           else f"modal filter dense {n_act}x{n_act}")
             """How the modal filter is applied, for the actor's log."""
+            w = getattr(policy, "modal_w", None)
+            self.modal_branch = w is not None
+            """Whether the policy has the modal branch (networks.modal_output): its taps, scales folded in:"""
+            if w is not None:
+                w = w.detach().to(torch.float32)
+                self.mw_obs = (w[:k] * inv_obs).contiguous()  # (k, m), by recency of o
+                self.mw_act = (w[k:] * inv_act).contiguous()  # (k, m), by recency of a
+                self.q_branch = (self.q / a_max).contiguous()  # Q c, in the units of layer 3's output / a_max
         self.arch = dict(arch)
 
 
@@ -183,6 +191,10 @@ class FastPolicy:
         self._a = torch.zeros(n_act)
         self._a_np = self._a.numpy()
         self._u = torch.zeros(n_act)  # Q^T y (its first m entries) where the modal filter is thin
+        # the modal branch: rings of the frames' modal coefficients Q^T x (slots as the rings above), built
+        # for the Q of the policy set (`_modal_q`), and the branch's sum c over the history
+        self._modal_q: torch.Tensor | None = None
+        self._mring_obs = self._mring_act = self._mtmp = self._c = self._csum = self._cnow = torch.zeros(0)
 
         self.packed: PackedPolicy | None = None
         self._generation = 0
@@ -201,14 +213,34 @@ class FastPolicy:
                 or packed.w_act.shape[1] != 9 * self.k:
             raise ValueError("the policy's architecture differs from this FastPolicy's")
         self.packed = packed
+        if packed.modal_branch and (self._modal_q is None or not torch.equal(self._modal_q, packed.qt)):
+            self._build_modal_rings(packed.qt)
         self._y9[9 * self._P + 1] = packed.b3
         self._generation += 1
         self._h_key = None
+
+    def _build_modal_rings(self, qt: torch.Tensor) -> None:
+        """The modal coefficients of every frame in the rings for this Q^T (m, n_act): at the first policy
+        with the modal branch, and when Q changes (2k products of m x n_act, at an episode boundary)."""
+        k, m = self.k, qt.shape[0]
+        self._modal_q = qt
+        self._mring_obs, self._mring_act = torch.zeros(k, m), torch.zeros(k, m)
+        self._mtmp, self._c, self._csum, self._cnow = torch.zeros(k, m), torch.zeros(m), torch.zeros(m), torch.zeros(m)
+        index = torch.as_tensor(self.arch["mask_index"], dtype=torch.long)
+        centre = 4  # tap (0, 0): the frame itself at the grid cells
+        for ring, mring in ((self._ring_obs, self._mring_obs), (self._ring_act, self._mring_act)):
+            torch.mm(ring[:, centre].index_select(1, index), qt.T, out=mring)
+
+    def _push_modal(self, mring: torch.Tensor, slot: int) -> None:
+        if self._modal_q is not None:
+            torch.mv(self._modal_q, self._ext[: self.n_act], out=mring[slot])
 
     def reset(self) -> None:
         """Zero history (as at start-up)."""
         self._ring_obs.zero_()
         self._ring_act.zero_()
+        self._mring_obs.zero_()
+        self._mring_act.zero_()
         self._head_obs = self._head_act = 0
         self._n_obs += 1
         self._n_act += 1
@@ -219,6 +251,7 @@ class FastPolicy:
         self._head_obs = h = (self._head_obs - 1) % self.k
         self._ext_np[: self.n_act] = obs
         torch.index_select(self._ext, 0, self._src, out=self._ring_obs_slots[h])
+        self._push_modal(self._mring_obs, h)
         self._n_obs += 1
 
     def push_action(self, action: np.ndarray) -> None:
@@ -226,6 +259,7 @@ class FastPolicy:
         self._head_act = h = (self._head_act - 1) % self.k
         self._ext_np[: self.n_act] = action
         torch.index_select(self._ext, 0, self._src, out=self._ring_act_slots[h])
+        self._push_modal(self._mring_act, h)
         self._n_act += 1
 
     def correct_action(self, action: np.ndarray) -> None:
@@ -233,6 +267,7 @@ class FastPolicy:
         prepared from the old one is invalid from now on (act() recomputes it) [raw units]."""
         self._ext_np[: self.n_act] = action
         torch.index_select(self._ext, 0, self._src, out=self._ring_act_slots[self._head_act])
+        self._push_modal(self._mring_act, self._head_act)
         self._n_act += 1
 
     def load_history(self, state: torch.Tensor | np.ndarray) -> None:
@@ -245,6 +280,8 @@ class FastPolicy:
             torch.index_select(self._ext, 0, self._src, out=self._ring_obs_slots[c])
             self._ext[: self.n_act] = s[self.k + c, index]
             torch.index_select(self._ext, 0, self._src, out=self._ring_act_slots[c])
+        if self._modal_q is not None:
+            self._build_modal_rings(self._modal_q)
         self._n_obs += 1
         self._n_act += 1
         self._h_key = None
@@ -273,11 +310,27 @@ class FastPolicy:
         if m > n1:
             self._H.addmm_(w[:, 9 * n1 : 9 * m], ring[: m - n1].view(9 * (m - n1), P))
 
+    def _modal_accumulate(self, w: torch.Tensor, mring: torch.Tensor, head: int, start: int, m: int) -> None:
+        """c += sum_j w[j] * mring[slot of recency start + j], j < m (the modal branch's `_accumulate`)."""
+        if m <= 0:
+            return
+        s = (head + start) % self.k
+        n1 = min(m, self.k - s)
+        torch.mul(w[:n1], mring[s : s + n1], out=self._mtmp[:n1])
+        if m > n1:
+            torch.mul(w[n1:m], mring[: m - n1], out=self._mtmp[n1:m])
+        torch.sum(self._mtmp[:m], 0, out=self._csum)
+        self._c.add_(self._csum)
+
     def _compute_history_part(self, obs_start: int) -> None:
         p = self.packed
         self._H.copy_(p.b1.expand_as(self._H))
         self._accumulate(p.w_obs, self._ring_obs, self._head_obs, obs_start, self.k - 1)
         self._accumulate(p.w_act, self._ring_act, self._head_act, 0, self.k)
+        if p.modal_branch:
+            self._c.zero_()
+            self._modal_accumulate(p.mw_obs[1:], self._mring_obs, self._head_obs, obs_start, self.k - 1)
+            self._modal_accumulate(p.mw_act, self._mring_act, self._head_act, 0, self.k)
         # valid for the act() made once the obs ring holds (n_obs + 1 - obs_start) frames
         self._h_key = (self._n_obs + 1 - obs_start, self._n_act, self._generation)
 
@@ -317,6 +370,9 @@ class FastPolicy:
         torch.mm(p.w3, self._z2, out=self._y9_mat)
         torch.index_select(self._y9, 0, self._idx3, out=self._g3_flat)
         torch.sum(self._g3, 0, out=self._y)
+        if p.modal_branch:  # + Q (c + w_0 * Q^T o_t) / a_max, before the clip
+            torch.addcmul(self._c, p.mw_obs[0], self._mring_obs[self._head_obs], out=self._cnow)
+            self._y.addmv_(p.q_branch, self._cnow)
         self._y.tanh_()
         if p.thin:
             torch.mv(p.qt, self._y, out=self._u[: p.qt.shape[0]])

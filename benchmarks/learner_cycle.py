@@ -65,7 +65,7 @@ def measure(job: dict) -> dict:
     over = [f"po4ao.history={k}", f"po4ao.filters={f}", "po4ao.warmup_episodes=3", "po4ao.pretrain_cycles=1"]
     if e is not None:
         over.append(f"po4ao.ensemble={e}")
-    cfg = config.load("nominal", over)
+    cfg = config.load("nominal", over + list(job.get("set", [])))
     hp = cfg.po4ao
     trainer = Trainer(hp, mask, q.astype(np.float32), n_controlled, cfg.control.leak, device=job["device"], seed=0,
                       precision=job["precision"])
@@ -92,7 +92,7 @@ def measure(job: dict) -> dict:
             "episode_s": episode_s, "peak_rss_mib": round(peak, 1),
             "dynamics_loss": float(np.mean(d_loss)), "policy_loss": float(np.mean(p_loss)),
             "batch": hp.batch_size, "dynamics_steps": hp.dynamics_steps, "policy_steps": hp.policy_steps,
-            "horizon": hp.horizon, "episode_frames": hp.episode_frames}
+            "horizon": hp.horizon, "episode_frames": hp.episode_frames, "set": list(job.get("set", []))}
 
 
 def _rss_mib(pid: int) -> float:
@@ -153,6 +153,8 @@ def main() -> None:
     p.add_argument("--max-seconds", type=float, default=900.0, help="longest run of one configuration [s]")
     p.add_argument("--max-mem-frac", type=float, default=0.8, help="largest RSS of one configuration, a share of the memory available [-]")
     p.add_argument("--json", type=Path, default=None, help="write the records (and the CPU) as JSON to this file")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="one more config override for every configuration (repeatable), e.g. po4ao.modal_branch=true")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = p.parse_args()
     from po4ao.common.service.affinity import available_cpus, pin_to_cpus
@@ -192,7 +194,7 @@ def main() -> None:
                 for e in args.ensemble or [None]:
                     for prec in precisions:
                         job = {"n_across": n, "history": k, "filters": f, "ensemble": e, "precision": prec,
-                               "device": args.device, "cycles": args.cycles}
+                               "device": args.device, "cycles": args.cycles, "set": args.set}
                         r = run_one(job, args)
                         records.append(r)
                         if "skipped" in r:

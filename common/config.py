@@ -307,6 +307,8 @@ class PO4AOConfig:
     """Share of policy episodes whose policy commands get an exploration dither, evenly spread over the episode numbers [-]."""
     dither_sigma: float = 0.0
     """Dither rms per actuator before the projection on the controlled modes, as a fraction of the full stroke (as warmup_noise) [-]."""
+    modal_branch: bool = False
+    """A per-mode linear filter beside the policy's convolutions: k taps on o and k on a for each controlled mode, in the policy (starting as the warm-up's integrator) and the dynamics (docs/algorithm.md) [-]."""
 
 
 @dataclass

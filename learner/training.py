@@ -38,7 +38,8 @@ import numpy as np
 import torch
 
 from po4ao.common.config import PO4AOConfig
-from po4ao.common.control.networks import Dynamics, Policy, make_arch, modal_projection, policy_tensors, to_grid
+from po4ao.common.control.networks import (Dynamics, Policy, make_arch, modal_coefficients, modal_projection,
+                                           policy_tensors, to_grid)
 
 from .precision import resolve_precision
 from .replay import Replay, WindowCounts
@@ -63,9 +64,10 @@ class Trainer:
         seed = hp.seed if seed is None else seed
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
-        self.arch = make_arch(mask, hp.history, hp.filters, hp.action_clip)
-        self.policy = Policy(self.arch, modal_projection(modal_basis, n_controlled)).to(self.device)
-        self.dynamics = Dynamics(self.arch, hp.ensemble).to(self.device)
+        self.arch = make_arch(mask, hp.history, hp.filters, hp.action_clip, hp.modal_branch)
+        q = modal_projection(modal_basis, n_controlled)
+        self.policy = Policy(self.arch, q).to(self.device)
+        self.dynamics = Dynamics(self.arch, hp.ensemble, q).to(self.device)
         self.precision, self.precision_why = resolve_precision(precision, self.device.type)
         self.policy.to(memory_format=torch.channels_last)
         self.dynamics.to(memory_format=torch.channels_last)
@@ -113,8 +115,23 @@ class Trainer:
         obs, act = self.replay.warmup_rows()  # the rows of valid windows only: what training sees
         self.policy.obs_scale.fill_(float(obs.std()) or 1.0)
         self.policy.act_scale.fill_(float(act.std()) or 1.0)
+        if self.policy.modal_w is not None:
+            self._start_modal_branch(obs, act)
         if self.policy_ema is not None:
             self.published_policy()  # the average's buffers are the raw policy's
+
+    def _start_modal_branch(self, obs: np.ndarray, act: np.ndarray) -> None:
+        """The policy's modal branch starts as the warm-up's control law: a_t = -g o_t, g the gain
+        least squares fits to the warm-up rows (the integrator's, the exploration noise being
+        independent of o_t), in normalised units on the o_t tap of every mode."""
+        o, a = np.asarray(obs, np.float64), np.asarray(act, np.float64)
+        g = -float(np.sum(o * a) / np.sum(o * o)) if np.sum(o * o) > 0 else 0.0
+        scale = float(self.policy.obs_scale) / float(self.policy.act_scale)
+        with torch.no_grad():
+            self.policy.modal_w.zero_()
+            self.policy.modal_w[0].fill_(-g * scale)
+            if self.policy_ema is not None:
+                self.policy_ema.modal_w.copy_(self.policy.modal_w)
 
     def _batch(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(state s_t, action a_t, target o_(t+1)), normalised, from windows of k + 2 frames.
@@ -152,7 +169,7 @@ class Trainer:
         """mean (p_omega(s_t, a_t) - o_(t+1))^2 over members, windows and actuators; with index (E, B),
         member e's part is over the windows index[e] only (repeats count), from one batched forward."""
         with self._autocast():
-            pred = self.dynamics(state, action)
+            pred = self.dynamics(state, action, self._coefficients(state))
         if index is None:
             return ((pred.float() - target) ** 2).mean()
         err = ((pred.float() - target) ** 2).mean(2)  # (E, B): every member on every window
@@ -180,17 +197,29 @@ class Trainer:
         loss = state.new_zeros((), dtype=torch.float32)
         self.last_rollout_members = []
         with self._autocast():  # one context for the whole rollout: the weights are cast once, not per step
+            coeff = self._coefficients(state)
             for h in range(H):
                 s = rows.view(B, n, n, 2 * k).permute(0, 3, 1, 2)
-                a = self.policy(s).float()
-                o_next, penalty = self._next_obs(self.dynamics(s, a).float())
+                a = self.policy(s, coeff).float()
+                o_next, penalty = self._next_obs(self.dynamics(s, a, coeff).float())
                 loss = loss + (o_next**2).mean() + lam * (a**2).mean()
                 if penalty is not None:
                     loss = loss + penalty
                 if h + 1 < H:  # the last step's next state is never used
                     rows = torch.cat([to_grid(o_next, self._index, n).view(B, n * n, 1), rows[:, :, : k - 1],
                                       to_grid(a, self._index, n).view(B, n * n, 1), rows[:, :, k : 2 * k - 1]], dim=2)
+                    if coeff is not None:  # the same shift, in modal coefficients: two thin products, not 2k
+                        q = self.policy.modal_q.to(coeff.dtype)
+                        coeff = torch.cat([(o_next.to(q.dtype) @ q).unsqueeze(1), coeff[:, : k - 1],
+                                           (a.to(q.dtype) @ q).unsqueeze(1), coeff[:, k : 2 * k - 1]], dim=1)
         return loss
+
+    def _coefficients(self, state: torch.Tensor) -> torch.Tensor | None:
+        """The state's modal coefficients (B, 2k, m) with the modal branch (computed once per batch and
+        shifted through the rollout like the state), else None."""
+        if self.policy.modal_w is None:
+            return None
+        return modal_coefficients(state, self._index, self.policy.modal_q)
 
     def _next_obs(self, pred: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The rollout's o~_(t+h+1) (B, n_act) from the members' predictions (E, B, n_act), and the

@@ -10,6 +10,14 @@ warm-up standard deviations:  [o_t, o_(t-1), ..., o_(t-k+1), a_(t-1), ..., a_(t-
   action in the span of the controlled KL modes. F is an orthogonal projector, kept as Q (n_act x m,
   orthonormal columns spanning the m controlled modes: F = Q Q^T) and applied as two thin products:
   2 n_act m multiply-adds and n_act m numbers instead of n_act^2 (what lets ELT-size DMs fit).
+- Modal branch (option `modal_branch`, off by default): beside the convolutions, a per-mode linear
+  filter of the whole state, y += Q (sum_c w_c * (Q^T s_c)), with k taps on o and k on a for each of
+  the m controlled modes (2k m weights; the learner starts the policy's as the warm-up's integrator
+  law, the model's at zero), added before the soft clip. The convolutions
+  see a 7x7-actuator neighbourhood and apply one law to every spatial frequency; the branch lets the
+  policy give each pupil-wide mode its own temporal filter, as a per-mode linear predictor does. The
+  dynamics gets the same branch (per member, with one more tap on the candidate action): the
+  policy can only filter a mode as well as the model predicts it.
 - Dynamics: an ensemble of E networks of the same kind with the candidate action a_t as one more
   input channel, predicting o_(t+1) as o_t plus a learned increment; the members run batched
   (grouped convolutions), one stack for the whole ensemble.
@@ -23,8 +31,10 @@ import numpy as np
 import torch
 from torch import nn
 
-ARCH_KEYS = ("kind", "n_across", "n_act", "history", "filters", "action_clip")
+ARCH_KEYS = ("kind", "n_across", "n_act", "history", "filters", "action_clip", "modal_branch")
 """What must match for weights to be loadable into a policy (checked by `same_architecture`)."""
+ARCH_DEFAULTS = {"modal_branch": False}
+"""Keys added to the architecture later, as older configs (without them) meant them."""
 
 
 def modal_filter(modal_basis: np.ndarray, n_controlled: int) -> np.ndarray:
@@ -56,7 +66,8 @@ def check_orthonormal(q: np.ndarray | torch.Tensor, tol: float = 1e-3) -> None:
         raise ValueError(f"modal_q's columns are not orthonormal (error {err:.3g} > {tol})")
 
 
-def make_arch(mask: np.ndarray, history: int, filters: int, action_clip: float) -> dict[str, Any]:
+def make_arch(mask: np.ndarray, history: int, filters: int, action_clip: float,
+              modal_branch: bool = False) -> dict[str, Any]:
     """The policy's architecture config (a plain msgpack-able dict)."""
     mask = np.asarray(mask, dtype=bool)
     return {
@@ -66,13 +77,14 @@ def make_arch(mask: np.ndarray, history: int, filters: int, action_clip: float) 
         "history": int(history),
         "filters": int(filters),
         "action_clip": float(action_clip),
+        "modal_branch": bool(modal_branch),
         "mask_index": [int(i) for i in np.flatnonzero(mask)],
     }
 
 
 def same_architecture(a: dict[str, Any], b: dict[str, Any]) -> bool:
     """True when weights made for `a` load into a network built for `b`."""
-    return all(a.get(k) == b.get(k) for k in ARCH_KEYS) and list(a.get("mask_index", [])) == list(b.get("mask_index", []))
+    return all(a.get(k, ARCH_DEFAULTS.get(k)) == b.get(k, ARCH_DEFAULTS.get(k)) for k in ARCH_KEYS) and list(a.get("mask_index", [])) == list(b.get("mask_index", []))
 
 
 def _conv_stack(c_in: int, filters: int) -> nn.Sequential:
@@ -99,11 +111,35 @@ class Policy(nn.Module):
         self.register_buffer("modal_q", torch.tensor(np.asarray(modal_q, dtype=np.float32)).contiguous())
         self.register_buffer("obs_scale", torch.ones(()))
         self.register_buffer("act_scale", torch.ones(()))
+        self.modal_w: nn.Parameter | None = None
+        """The modal branch's taps (2k, m): w_c for state channel c (o_t .. o_(t-k+1), a_(t-1) .. a_(t-k))."""
+        if arch.get("modal_branch", False):
+            self.modal_w = nn.Parameter(torch.zeros(2 * k, self.modal_q.shape[1]))
 
-    def forward(self, state: torch.Tensor) -> torch.Tensor:
+    def forward(self, state: torch.Tensor, coeff: torch.Tensor | None = None) -> torch.Tensor:
+        """coeff: the state's modal coefficients (`modal_coefficients`), where the caller has them."""
         y = self.net(state).flatten(1)[:, self.index]
+        if self.modal_w is not None:
+            if coeff is None:
+                coeff = modal_coefficients(state, self.index, self.modal_q)
+            y = y + modal_output(coeff, self.modal_q, self.modal_w)
         y = self.a_max * torch.tanh(y / self.a_max)
         return (y @ self.modal_q) @ self.modal_q.T  # y F, F = Q Q^T symmetric
+
+
+def modal_coefficients(state: torch.Tensor, index: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """Q^T s_c for every channel c of a state (B, C, n, n) at the valid actuators `index`: (B, C, m)."""
+    b, c = state.shape[:2]
+    s = state.permute(0, 2, 3, 1).reshape(b, -1, c)[:, index]  # (B, n_act, C): a view of channels-last memory
+    return s.transpose(1, 2) @ q.to(s.dtype)
+
+
+def modal_output(coeff: torch.Tensor, q: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Q (sum_c w_c * coeff_c), Q (n_act, m), coefficients (B, C, m): (B, n_act) for taps w (C, m),
+    (E, B, n_act) for E members' taps w (E, C, m)."""
+    w = w.to(coeff.dtype)
+    summed = (coeff * w).sum(1) if w.dim() == 2 else (coeff.unsqueeze(0) * w.unsqueeze(1)).sum(2)  # (B | E B, m)
+    return summed @ q.T.to(coeff.dtype)
 
 
 class Dynamics(nn.Module):
@@ -115,7 +151,8 @@ class Dynamics(nn.Module):
     separate `_conv_stack` (`member`, `load_members`), initialised alike (same fan-in per member).
     """
 
-    def __init__(self, arch: dict[str, Any], ensemble: int):
+    def __init__(self, arch: dict[str, Any], ensemble: int, modal_q: np.ndarray | torch.Tensor | None = None):
+        """modal_q: Q (n_act, m), needed with the modal branch (arch "modal_branch")."""
         super().__init__()
         k, f = arch["history"], arch["filters"]
         if ensemble < 1:
@@ -130,16 +167,29 @@ class Dynamics(nn.Module):
             nn.Conv2d(e * f, e, 3, padding=1, groups=e),
         )
         self.register_buffer("index", torch.as_tensor(arch["mask_index"], dtype=torch.long))
+        self.modal_w: nn.Parameter | None = None
+        """The modal branch's taps (E, 2k + 1, m): member e, state channel c (the action last)."""
+        if arch.get("modal_branch", False):
+            if modal_q is None:
+                raise ValueError("the modal branch needs the modal factor modal_q")
+            self.register_buffer("modal_q", torch.tensor(np.asarray(modal_q, dtype=np.float32)).contiguous())
+            self.modal_w = nn.Parameter(torch.zeros(e, 2 * k + 1, self.modal_q.shape[1]))
 
-    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def forward(self, state: torch.Tensor, action: torch.Tensor, coeff: torch.Tensor | None = None) -> torch.Tensor:
+        """coeff: the state's modal coefficients (`modal_coefficients`), where the caller has them."""
         a = to_grid(action.to(state.dtype), self.index, self.n_across).unsqueeze(1)
         if state.is_contiguous(memory_format=torch.channels_last):  # stay channels-last (the faster conv layout)
             x = torch.cat([state.permute(0, 2, 3, 1), a.permute(0, 2, 3, 1)], dim=3).permute(0, 3, 1, 2)
         else:
             x = torch.cat([state, a], dim=1)
         o_t = state[:, 0].flatten(1)[:, self.index]
-        y = self.net(x).flatten(2)[:, :, self.index]  # (B, E, n_act)
-        return o_t.unsqueeze(0) + y.transpose(0, 1)
+        y = self.net(x).flatten(2)[:, :, self.index].transpose(0, 1)  # (E, B, n_act)
+        if self.modal_w is not None:
+            if coeff is None:
+                coeff = modal_coefficients(state, self.index, self.modal_q)
+            coeff = torch.cat([coeff, (action.to(coeff.dtype) @ self.modal_q.to(coeff.dtype)).unsqueeze(1)], dim=1)
+            y = y + modal_output(coeff, self.modal_q, self.modal_w)
+        return o_t.unsqueeze(0) + y
 
     def _slices(self, e: int) -> list[slice]:
         f = self.filters

@@ -207,3 +207,49 @@ def test_with_large_weights_the_fast_path_is_as_close_to_float64_as_the_referenc
         ref.push_action(applied)
         fast.prepare_next()
     assert e_fast <= TOL, (e_fast, e_ref)
+
+
+def _modal_policy(arch: dict, n_controlled: int, seed: int) -> Policy:
+    pol = _policy(arch, n_controlled, seed)
+    with torch.no_grad():  # taps large enough that the branch moves the output (it starts at zero in training)
+        pol.modal_w.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(seed))
+    return pol
+
+
+@pytest.mark.parametrize("n_across,n_valid,k,f", [(17, 241, 16, 32), (6, 32, 3, 4)])
+def test_modal_branch_on_the_fast_path_matches_the_reference(n_across, n_valid, k, f):
+    torch.set_num_threads(1)
+    arch = make_arch(DMGeometry(n_across, n_valid).mask, k, f, 0.08, modal_branch=True)
+    n_act = arch["n_act"]
+    n_c = max(2, n_act - n_act // 8)
+    fast, ref = PO4AOController(arch), PO4AOController(arch, fast=False)
+    assert fast.path.kind == "python" and "modal branch" in fast.describe()  # the kernel has no such branch
+    rng = np.random.default_rng(k)
+    worst = 0.0
+    for t in range(120):
+        if t in (7, 60):  # the first policy after 7 frames of history, then a new one (a new Q too)
+            pol = _modal_policy(arch, n_c if t == 7 else n_c - 1, seed=t)
+            assert fast.load(arch, policy_tensors(pol), t) and ref.load(arch, policy_tensors(pol), t)
+        o = (rng.standard_normal(n_act) * 0.02).astype(np.float32)
+        fast.push_obs(o)
+        ref.push_obs(o)
+        applied = 0.003 * rng.standard_normal(n_act)
+        if t >= 7:
+            a, a_ref = fast.step(o), ref.step(o)
+            worst = max(worst, _rel(a, a_ref))
+            applied += a_ref
+        applied = np.clip(applied, -0.05, 0.05)
+        fast.push_action(applied * 0.5)
+        ref.push_action(applied * 0.5)
+        if t % 5 == 3:  # the DM took another command than the one pushed
+            fast.correct_action(applied)
+            ref.correct_action(applied)
+        if rng.random() < 0.6:
+            fast.prepare_next()
+    assert worst <= TOL, worst
+    fast.push_obs(o)
+    ref.push_obs(o)
+    a_ref = ref.step(o)
+    with torch.no_grad():
+        ref.policy.modal_w.zero_()
+    assert _rel(ref.step(o), a_ref) > 0.05  # the branch is a real part of the function compared

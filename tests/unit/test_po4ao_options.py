@@ -305,3 +305,43 @@ def test_no_dither_in_warmup_episodes_or_when_off():
     assert [runner.dither_sigma(e) for e in (0, w - 1)] == [0.0, 0.0] and runner.dither_sigma(w) == 0.01 * FULL_STROKE
     cfg.po4ao.dither_fraction = 0.0
     assert runner.dither_sigma(w) == 0.0
+
+
+# -- the modal branch -------------------------------------------------------------------------------
+
+def _plain_rollout_loss(t: Trainer, state: torch.Tensor) -> torch.Tensor:
+    """The rollout as the networks compute it without the trainer's shifted coefficients (from each state)."""
+    k, n, B = t.hp.history, N, state.shape[0]
+    rows = state.permute(0, 2, 3, 1).reshape(B, n * n, 2 * k)
+    loss = state.new_zeros(())
+    for h in range(t.hp.horizon):
+        s = rows.view(B, n, n, 2 * k).permute(0, 3, 1, 2)
+        a = t.policy(s)
+        o_next = t.dynamics(s, a).mean(0)
+        loss = loss + (o_next**2).mean() + t.hp.action_penalty * (a**2).mean()
+        rows = torch.cat([to_grid(o_next, t._index, n).view(B, n * n, 1), rows[:, :, : k - 1],
+                          to_grid(a, t._index, n).view(B, n * n, 1), rows[:, :, k : 2 * k - 1]], dim=2)
+    return loss
+
+
+def test_the_modal_branch_starts_as_the_warmup_law_and_its_rollout_shifts_the_coefficients_exactly():
+    t = _trainer(modal_branch=True)
+    obs, act = t.replay.warmup_rows()
+    g = -float(np.sum(obs * act) / np.sum(obs * obs))
+    w = t.policy.modal_w.detach()
+    scale = float(t.policy.obs_scale / t.policy.act_scale)
+    assert torch.allclose(w[0], torch.full_like(w[0], -g * scale)) and not w[1:].any()  # a_t = -g o_t, every mode
+    assert not t.dynamics.modal_w.detach().any()  # the model's branch starts at zero
+    with torch.no_grad():  # taps everywhere, so that every shifted channel counts
+        t.policy.modal_w.normal_(0.0, 0.5)
+        t.dynamics.modal_w.normal_(0.0, 0.5)
+    state, _, _ = t._batch()
+    want = _plain_rollout_loss(t, state)
+    got = t.rollout_loss(state)
+    assert torch.allclose(got, want, rtol=1e-5), (got, want)
+    with torch.no_grad():
+        t.policy.modal_w.zero_()
+    assert not torch.allclose(t.rollout_loss(state), want, rtol=1e-3)  # the branch is in the loss compared
+    # published, it loads into the actor's policy with the same output
+    arch, tensors = t.policy_message()
+    assert arch["modal_branch"] and tensors["modal_w"].shape == (2 * t.hp.history, t.policy.modal_q.shape[1])
