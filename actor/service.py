@@ -69,6 +69,8 @@ SPIN_PERIODS = 2
 """With spin_wait, how long after a frame the loop polls for the next before it sleeps in `recv` [periods]."""
 WAIT_PLANT_TOKEN_S = 10.0
 """How long the actor waits for the plant's session token after its calibration came [s]."""
+LINGER_S = 1.0
+"""After its last frame (--frames), the longest the actor waits for the plant to take its last command [s]."""
 
 
 class ActorService:
@@ -287,8 +289,20 @@ class ActorService:
             if policy.waiting:
                 policy.deliver(offer)
         gc.unfreeze()
+        if limit is not None and c.frames >= limit:
+            self._linger(obs_sub)
         runner.finish()  # the open episode, its last row missing: no Obs will finalise it
         self._ship_finished()
+
+    def _linger(self, obs_sub) -> None:
+        """After the last frame of --frames, before the token goes: wait for the next Obs, the plant's
+        token to go, a stop, or LINGER_S (the protocol's leave rule). Zenoh does not order the token's
+        removal after the Cmd put before it, and the plant applies a Cmd only from a session whose token
+        it still saw when the Cmd arrived: leaving at once can lose the last command."""
+        end = time.monotonic() + LINGER_S
+        while self.gate.plant_zids and not self.stop.is_set() and (left := end - time.monotonic()) > 0:
+            if obs_sub.recv(timeout_s=min(left, 0.05)) is not None:
+                return
 
     def _ship_finished(self) -> int:
         n = 0

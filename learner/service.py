@@ -309,7 +309,10 @@ class LearnerService:
             state, meta = ckpt.load(p)
         except ckpt.CheckpointError as exc:  # an old or foreign file: say so, never train on top of it
             raise OptionError(f"--checkpoint: {exc}") from None
-        self.trainer.load_state_dict(state)
+        try:
+            self.trainer.load_state_dict(state)
+        except ValueError as exc:  # made with other networks: say so, never train on top of it
+            raise OptionError(f"--checkpoint {p}: {exc}") from None
         self.counters.resumed_version = int(self.trainer.version)
         self.replay.resume(meta.get("replay_seq"))
         log.info("resumed from %s: policy version %d, warm-up done %s (saved %s)", p, self.counters.resumed_version,

@@ -39,7 +39,7 @@ import torch
 
 from po4ao.common.config import PO4AOConfig
 from po4ao.common.control.networks import (Dynamics, Policy, make_arch, modal_coefficients, modal_projection,
-                                           policy_tensors, to_grid)
+                                           policy_tensors, same_architecture, to_grid)
 
 from .precision import resolve_precision
 from .replay import Replay, WindowCounts
@@ -331,6 +331,10 @@ class Trainer:
         }
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
+        """Raises ValueError for a checkpoint of another architecture (history, filters, modal branch, DM ...)."""
+        if "arch" in d and not same_architecture(d["arch"], self.arch):
+            diff = sorted(k for k in set(d["arch"]) | set(self.arch) if d["arch"].get(k) != self.arch.get(k))
+            raise ValueError(f"the checkpoint's networks differ from this config's ({', '.join(diff)})")
         self.policy.load_state_dict(d["policy"])
         if self.policy_ema is not None:  # a checkpoint without the average (written with it off) restarts it
             self.policy_ema.load_state_dict(d.get("policy_ema") or d["policy"])

@@ -345,3 +345,10 @@ def test_the_modal_branch_starts_as_the_warmup_law_and_its_rollout_shifts_the_co
     # published, it loads into the actor's policy with the same output
     arch, tensors = t.policy_message()
     assert arch["modal_branch"] and tensors["modal_w"].shape == (2 * t.hp.history, t.policy.modal_q.shape[1])
+
+
+def test_a_checkpoint_without_the_branch_is_refused_by_a_trainer_with_it_and_says_why():
+    plain, branch = _trainer(), _trainer(modal_branch=True)
+    with pytest.raises(ValueError, match="modal_branch"):
+        branch.load_state_dict(plain.state_dict())
+    branch.load_state_dict(branch.state_dict())  # its own loads
