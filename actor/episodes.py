@@ -26,6 +26,9 @@
   observation power of the last `guard_reference_episodes` episodes that were not guarded. The
   version that tripped stays out, and so does any other, until weights with a newer version and
   trained_on_episode >= the tripped episode are in;
+- lockstep training (`po4ao.cycles_per_episode` > 0, `awaited_training`): the Obs that opens policy
+  episode e waits in the actor until weights trained on episode e - 2 are in (not the first policy
+  episode after a warm-up, nor under the operator's hold);
 - operator (`configure`, `restart_warmup`, applied at an episode boundary): the integrator law's
   gain; `hold` keeps newer policy versions waiting (the newest kept, installed at the first boundary
   after the hold ends); a warm-up restart runs `warmup_episodes` episodes of warm-up again from the
@@ -363,6 +366,20 @@ class EpisodeRunner:
     def at_boundary(self, obs: Obs) -> bool:
         """Obs t would open a new episode: the first one, a new plant session, or past the episode's span."""
         return not self._n or obs.session != self.dm.session or obs.frame >= self._first_frame + self.T
+
+    def awaited_training(self, obs: Obs) -> int:
+        """Lockstep training (po4ao.cycles_per_episode > 0): when Obs t opens policy episode e, not the
+        first after a warm-up, e - 2 while neither the policy in the loop nor the one waiting is trained
+        on it; else -1. One episode behind, as a learner fast enough does it beside the loop: episode
+        e - 1 is shipped at e's first Obs, trained on while e runs, and its weights go in at e + 1."""
+        if self.hp.cycles_per_episode <= 0 or self.hold or not self._n or not self.at_boundary(obs):
+            return -1
+        e = self.episode + 1
+        if self.warmup_start <= e <= self.warmup_end or self.restart_due:  # a warm-up, or the first policy episode
+            return -1
+        have = max(self.po4ao.trained_on if self.po4ao.policy is not None else -1,
+                   self._pending[2] if self._pending is not None else -1)
+        return e - 2 if have < e - 2 else -1
 
     def park(self, obs: Obs) -> None:
         """Obs t goes to another runner: row t-1 final with it, the open episode closed (shipped when

@@ -52,6 +52,12 @@ class ActorCounters(Counters):
     """Commands that could not be sent (not finite): the last good one went instead [frames]."""
     policy_swaps: int = 0
     """Episode boundaries at which another policy version took over [-]."""
+    learner_waits: int = 0
+    """Lockstep training: episode boundaries at which the loop waited for the learner's weights [-]."""
+    learner_wait_s: float = 0.0
+    """... the time those waits took in all [s] ..."""
+    learner_wait_timeouts: int = 0
+    """... and the waits that ran out (po4ao.sync_timeout_s): the loop went on with the policy it had [-]."""
     rejected_obs: Rejections = rejections("Obs", log)
 
 

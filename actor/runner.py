@@ -89,6 +89,11 @@ class Runner(Protocol):
     def at_boundary(self, obs: Obs) -> bool:
         """Whether Obs t would open a new episode (the point where another runner may take the loop)."""
 
+    def awaited_training(self, obs: Obs) -> int:
+        """Lockstep training (po4ao.cycles_per_episode > 0): the replay episode that weights must be
+        trained on before Obs t is answered, while neither the policy in the loop nor the one waiting
+        is; -1: answer now."""
+
     def park(self, obs: Obs) -> None:
         """Obs t (at a boundary) goes to another runner: row t-1 is final with it, the open episode
         is closed (shipped where it holds a training window), and no row is left open; given an Obs
@@ -120,6 +125,9 @@ class NoLearning:
 
     def at_boundary(self, obs: Obs) -> bool:
         return self._in_episode == 0  # episodes count answered frames
+
+    def awaited_training(self, obs: Obs) -> int:
+        return -1
 
     def park(self, obs: Obs) -> None:
         self.dm.arrive(obs)  # row t-1 final (its flag from Obs t's applied_source)

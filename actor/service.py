@@ -15,7 +15,8 @@ runner computes the full DM command v_t from the DM's (`Runner.step`), and the `
 next observation, the episodes it closed (one `ReplayChunk` each, handed to the replay sender's
 thread) and the weights that came (decoded on the bus's thread, built on the policy link's
 builder thread, handed to the runner, which swaps them in only at an episode boundary, only if
-newer). With `spin_wait` (a core of its own) it then sleeps until shortly before the next Obs is
+newer; with lockstep training, `po4ao.cycles_per_episode`, the Obs that opens a policy episode
+waits until the weights trained on the episode before last are in, `Runner.awaited_training`). With `spin_wait` (a core of its own) it then sleeps until shortly before the next Obs is
 due and polls for it from there, so that the step starts on an awake core. At stop the open episode is closed and shipped, its last row MISSING. Status (~1 Hz)
 comes from its own thread.
 """
@@ -226,6 +227,7 @@ class ActorService:
         runner, gate, commands, c, policy, rr = self.runner, self.gate, self.commands, self.counters, self.policy, self.frame_log
         offer, lat_add, step_add, clock = runner.offer_policy, self.latency.add, self.step_time.add, time.perf_counter_ns
         period_ns, limit, rr_on = self._period_ns, self.opts.frames, rr.enabled
+        lockstep_training = self.learning and self.cfg.po4ao.cycles_per_episode > 0
         guard_events, in_loop, overwritten = runner.guard_events, runner.policy_version, obs_sub.dropped
         switches = runner.switches
         spin, spin_from, spin_until = self.spin_wait, 0, 0
@@ -257,6 +259,9 @@ class ActorService:
             obs = gate.accept(sample.payload)
             if obs is None:
                 continue
+            if lockstep_training and (episode := runner.awaited_training(obs)) >= 0:
+                self._await_training(obs, episode)
+                t0 = clock()  # the wait is the learner's, counted apart: the latency is the actor's own
             t1 = clock()
             v = runner.step(obs)
             t2 = clock()
@@ -293,6 +298,30 @@ class ActorService:
             self._linger(obs_sub)
         runner.finish()  # the open episode, its last row missing: no Obs will finalise it
         self._ship_finished()
+
+    def _await_training(self, obs, episode: int) -> None:
+        """Lockstep training: before Obs t is answered, take weights in until the runner has a policy
+        trained on `episode`, a stop, or po4ao.sync_timeout_s (then the policy it has answers; logged)."""
+        c, runner, policy = self.counters, self.runner, self.policy
+        t0 = time.monotonic()
+        deadline = t0 + self.cfg.po4ao.sync_timeout_s
+        self.state = "waiting_learner"
+        while not self.stop.is_set():
+            policy.deliver(runner.offer_policy)
+            if runner.awaited_training(obs) < 0:
+                break
+            if time.monotonic() >= deadline:
+                c.learner_wait_timeouts += 1
+                log.warning("lockstep training: no weights trained on episode %d after %.0f s; frame %d goes on with "
+                            "policy version %d", episode, self.cfg.po4ao.sync_timeout_s, obs.frame, runner.policy_version)
+                break
+            time.sleep(0.005)
+        waited = time.monotonic() - t0
+        self.state = "running"
+        c.learner_waits += 1
+        c.learner_wait_s += waited
+        log.log(logging.INFO if c.learner_waits <= 3 else logging.DEBUG,
+                "lockstep training: frame %d waited %.2f s for weights trained on episode %d", obs.frame, waited, episode)
 
     def _linger(self, obs_sub) -> None:
         """After the last frame of --frames, before the token goes: wait for the next Obs, the plant's

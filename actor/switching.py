@@ -174,6 +174,9 @@ class SwitchingRunner:
     def at_boundary(self, obs: Obs) -> bool:
         return self._active.at_boundary(obs)
 
+    def awaited_training(self, obs: Obs) -> int:
+        return self._active.awaited_training(obs)  # a parked PO4AO waits for nothing: the loop is not its own
+
     def park(self, obs: Obs) -> None:
         self._active.park(obs)
 

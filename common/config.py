@@ -292,6 +292,10 @@ class PO4AOConfig:
     """The guard's reference power is the median observation power of this many recent episodes (warm-up or policy, not guarded) [episodes]."""
     seed: int = 0
     """Seed of network initialisation, sampling and exploration noise [-]."""
+    cycles_per_episode: int = 0
+    """Lockstep training: the learner trains this many cycles on each new policy episode and the loop waits for them, so a run's PO4AO does not depend on the host's speed (0: the learner trains freely beside the loop, as on sky; lockstep plant only) [cycles]."""
+    sync_timeout_s: float = 600.0
+    """With cycles_per_episode: the longest the loop waits at an episode boundary for the learner's weights before it goes on with the policy it has [s]."""
     # options under trial (docs/algorithm.md): each off by default, kept only where the bench shows it helps
     bootstrap: bool = False
     """Train each dynamics member on its own bootstrap resample of every step's batch (PETS) [-]."""
@@ -372,6 +376,10 @@ class Config:
         # PO4AO's options under trial (bootstrap .. dither_sigma)
         if p.rollout_member not in ("mean", "random", "mean-penalty"):
             raise ConfigError(f"po4ao.rollout_member must be 'mean', 'random' or 'mean-penalty', not {p.rollout_member!r}")
+        if p.cycles_per_episode < 0 or p.sync_timeout_s <= 0.0:
+            raise ConfigError("po4ao: need cycles_per_episode >= 0 and sync_timeout_s > 0")
+        if p.cycles_per_episode and self.plant.mode != "lockstep":
+            raise ConfigError("po4ao.cycles_per_episode (lockstep training) needs plant.mode = 'lockstep': a realtime loop cannot wait for the learner")
         if p.disagreement_penalty < 0.0 or not 0.0 <= p.policy_ema < 1.0 or p.policy_lr_after_pretrain < 0.0:
             raise ConfigError("po4ao: need disagreement_penalty >= 0, policy_ema in [0, 1) and policy_lr_after_pretrain >= 0")
         if not 0.0 <= p.dither_fraction <= 1.0 or p.dither_sigma < 0.0:

@@ -12,7 +12,9 @@ a resumed version, number after the newest version on the loop; then the main th
 accepted chunks into the Trainer before every cycle and, once the warm-up episodes are in, runs
 training cycles back to back (new data or not: the model and the policy keep improving on the
 replay); after each it publishes `PolicyWeights` (version = trainer.version, increasing across
-restarts) and checkpoints every `--checkpoint-every` seconds and at exit. Status (~1 Hz: replay,
+restarts) and checkpoints every `--checkpoint-every` seconds and at exit. With lockstep training
+(`po4ao.cycles_per_episode` N > 0) it runs N cycles on each state of the replay, publishes the N-th
+only and waits for the next episode; the actor waits for those weights at its episode boundaries. Status (~1 Hz: replay,
 version, losses, cycle time, gaps, rejections) comes from its own thread.
 
 An operator console (`learner/control`, po4ao.common.transport.control_link) can pause training
@@ -140,6 +142,8 @@ class LearnerService:
         self.newest_frame = -1
         """Plant frame just after the newest replay frame received (the `frame` of the learner's rerun logs)."""
         self._t_start = self._newest_at = self._last_checkpoint = time.monotonic()
+        self._lockstep: tuple[int, int] = (-2, 0)
+        """Lockstep training: (the newest replay episode the last versions were trained on, cycles on it since it came)."""
 
     # -- run ----------------------------------------------------------------------------------------
     def run(self) -> dict[str, Any] | None:
@@ -228,6 +232,10 @@ class LearnerService:
                 log.info("warm-up data in (%d warm-up episodes): %s", c.warmup_episodes,
                          "training" if c.cycles or t.version else
                          f"pre-training ({self.cfg.po4ao.pretrain_cycles} cycles) before the first policy")
+            if self._lockstep_done(t):  # lockstep training: this data has had its cycles; wait for the next episode
+                self.state = "waiting_data"
+                self.replay.wait(0.2)
+                continue
             self.state = "pretraining" if t.pretraining else "training"
             before, pretraining = t.version, t.pretraining
             stats = t.train_cycle()  # one cycle a call (pre-training too), so a stop request is seen between cycles
@@ -241,6 +249,8 @@ class LearnerService:
             self._to_rerun(row)
             if t.version == before:
                 continue  # still pre-training: nothing to publish yet
+            if not self._lockstep_count(t):
+                continue  # lockstep training: only the last cycle on this data is published (the loop waits for it)
             self._publish()
             published = self.policy.counters.versions_published
             if published <= 3 or published % 50 == 0:
@@ -253,6 +263,22 @@ class LearnerService:
             if max_versions is not None and published >= max_versions:
                 log.info("%d versions published (--max-versions): stopping", published)
                 break
+
+    def _lockstep_done(self, t: Any) -> bool:
+        """Lockstep training (po4ao.cycles_per_episode = N > 0): N cycles have run on the replay as it
+        is (its newest episode unchanged since), pre-training over: no further cycle until an episode comes."""
+        n = self.cfg.po4ao.cycles_per_episode
+        return n > 0 and not t.pretraining and self._lockstep[0] == t.replay.newest_episode and self._lockstep[1] >= n
+
+    def _lockstep_count(self, t: Any) -> bool:
+        """After a cycle that made a version: count it on its data; whether to publish it (always
+        without lockstep training; with it, the N-th cycle on the data only, the one the loop waits for)."""
+        n = self.cfg.po4ao.cycles_per_episode
+        if n <= 0:
+            return True
+        on, done = self._lockstep
+        self._lockstep = (t.trained_on_episode, done + 1 if on == t.trained_on_episode else 1)
+        return self._lockstep[1] >= n
 
     def _add(self, chunks: list[ReplayChunk]) -> None:
         """Accepted chunks into the Trainer's replay (main thread)."""

@@ -3,8 +3,10 @@
 Over the bus, every frame the plant publishes `Obs` on `plant/obs` and takes the answering `Cmd` from
 `actor/cmd`:
 - lockstep (default): it waits for the command of frame t before stepping (deterministic for a seed;
-  `plant.paced` also holds it to loop_hz, so a learner beside it trains as much per frame as on sky);
-  no command within `plant.cmd_timeout_s` (or no live actor) and the internal integrator takes the
+  `plant.paced` also holds it to loop_hz, so a learner beside it trains as much per frame as on sky;
+  with lockstep training, `po4ao.cycles_per_episode`, it waits up to po4ao.sync_timeout_s + 5 s for
+  a live actor, which may be waiting for the learner's weights); no command within
+  `plant.cmd_timeout_s` (or no live actor) and the internal integrator takes the
   frame (safe mode), which it leaves as soon as an actor's command for the current frame arrives;
 - realtime: it ticks on the wall clock at `loop.loop_hz`; a command that misses its tick is a dropped
   frame (the last command is held, at most `plant.cmd_timeout_s`), and with no live actor, or past
@@ -54,6 +56,8 @@ from .sim.system import AOSystem
 
 log = logging.getLogger("po4ao.plant")
 
+LOCKSTEP_TRAINING_MARGIN_S = 5.0
+"""Lockstep training: how much longer than po4ao.sync_timeout_s lockstep waits for a live actor's command [s]."""
 RERUN_COLUMNS = ("residual_nm", "strehl", "saturated_actuators", "safe_mode", "dropped_frames")
 """Per-frame scalars the plant sends to rerun, as columns every RERUN_FLUSH frames."""
 RERUN_FLUSH = 500
@@ -238,15 +242,16 @@ class PlantService:
             psf_long=(sci.cut(long_exposure) / peak).astype(np.float32))))
         self._seq["science"] += 1
 
-    def _take_cmd(self, frame: int, deadline: float) -> tuple[Cmd, int] | tuple[None, None]:
+    def _take_cmd(self, frame: int, deadline: float, until_token_goes: bool = False) -> tuple[Cmd, int] | tuple[None, None]:
         """The first valid Cmd for `frame` that arrives by `deadline` [clock s], and when it arrived
-        [clock ns]; everything else is counted and dropped."""
+        [clock ns]; everything else is counted and dropped. until_token_goes: give up when no actor
+        token is left (a long wait: no command will come)."""
         while True:
             remaining = deadline - self.clock.perf_counter()
             # looked at least once: a command may have come while the plant was busy past the deadline
             sample = self.clock.recv(self._cmd_sub, min(max(remaining, 0.0), 0.25))
             if sample is None:
-                if remaining <= 0 or self.stop.is_set():
+                if remaining <= 0 or self.stop.is_set() or (until_token_goes and not self._actor_alive.is_set()):
                     return None, None
                 continue
             cmd = self._valid_cmd(sample.payload, frame, sample.t_ns)
@@ -340,7 +345,11 @@ class PlantService:
         timeout = self.cfg.plant.cmd_timeout_s
         if not self._actor_alive.is_set():
             return period
-        return min(timeout, max(10 * period, 0.02)) if self._no_cmd else timeout
+        if self._no_cmd:
+            return min(timeout, max(10 * period, 0.02))
+        if self.cfg.po4ao.cycles_per_episode > 0:  # lockstep training: the actor may wait for the learner first
+            return max(timeout, self.cfg.po4ao.sync_timeout_s + LOCKSTEP_TRAINING_MARGIN_S)
+        return timeout
 
     def _stepped(self, command: np.ndarray) -> None:
         self._to_rerun(command)
@@ -366,7 +375,7 @@ class PlantService:
                 self.stepper.prefetch()  # kernels run without the GIL, so the Cmd is mostly stamped when it comes
             drop = self.injector.drop()  # drawn every frame, whatever the actor does: the schedule is the seed's
             wait = self._lockstep_wait(period)
-            cmd, t_cmd = self._take_cmd(frame, clock.perf_counter() + wait)
+            cmd, t_cmd = self._take_cmd(frame, clock.perf_counter() + wait, wait > self.cfg.plant.cmd_timeout_s)
             self._no_cmd = cmd is None
             injected = cmd is not None and drop and not operator
             if operator:  # still paced by the actor's answers, which are not applied

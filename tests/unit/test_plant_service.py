@@ -552,3 +552,18 @@ def test_injector_off_draws_nothing_and_keeps_every_frame():
     assert not inj.enabled and not any(inj.drop() for _ in range(1000)) and inj.bursts.sum() == 0
     with pytest.raises(ValueError):
         DropInjector(1.0, 1, 0)
+
+
+def test_lockstep_training_waits_for_an_actor_that_waits_for_its_learner(make_system):
+    """With po4ao.cycles_per_episode the actor may hold an episode's first answer until the learner's
+    weights are in: lockstep waits for a live actor up to sync_timeout_s + 5 s (frame 10's answer
+    after 20 s is taken, no safe mode), and gives up at once when the actor's token goes (frame 15)."""
+    system = make_system("tiny", "po4ao.cycles_per_episode=2", "po4ao.sync_timeout_s=30")
+    r = Run(system, 20, "o" * 15 + "x" + "n" * 4)
+    r.actor.latency_s[10] = 20.0
+    s = r.run()
+    _check_accounting(s, 20)
+    assert r.kinds() == "c" * 15 + "s" * 5
+    assert (s["cmd_frames"], s["safe_mode_frames"], s["stale_cmds"]) == (15, 5, 0)
+    waited = r.clock.perf_counter() - r.t0 - 14 * ON_TIME - 20.0  # frame 15 on: the token's going, then a period a frame
+    assert 4 * PERIOD <= waited <= 0.25 + 5 * PERIOD + 1e-9
