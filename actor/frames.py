@@ -57,7 +57,7 @@ class ActorCounters(Counters):
     learner_wait_s: float = 0.0
     """... the time those waits took in all [s] ..."""
     learner_wait_timeouts: int = 0
-    """... and the waits that ran out (po4ao.sync_timeout_s): the loop went on with the policy it had [-]."""
+    """... and the waits that ran out (po4ao.sync_timeout_s) or found no learner alive: the loop went on with the policy it had [-]."""
     rejected_obs: Rejections = rejections("Obs", log)
 
 

@@ -72,6 +72,8 @@ WAIT_PLANT_TOKEN_S = 10.0
 """How long the actor waits for the plant's session token after its calibration came [s]."""
 LINGER_S = 1.0
 """After its last frame (--frames), the longest the actor waits for the plant to take its last command [s]."""
+LEARNER_LOOK_S = 1.0
+"""Lockstep training: how often a wait for the learner's weights checks that a learner is alive [s]."""
 
 
 class ActorService:
@@ -306,14 +308,20 @@ class ActorService:
         t0 = time.monotonic()
         deadline = t0 + self.cfg.po4ao.sync_timeout_s
         self.state = "waiting_learner"
+        next_look = t0
         while not self.stop.is_set():
             policy.deliver(runner.offer_policy)
             if runner.awaited_training(obs) < 0:
                 break
-            if time.monotonic() >= deadline:
+            now = time.monotonic()
+            why = f"after {self.cfg.po4ao.sync_timeout_s:.0f} s" if now >= deadline else ""
+            if not why and now >= next_look:  # a learner that is gone will not answer: do not wait out the timeout
+                next_look = now + LEARNER_LOOK_S
+                why = "" if self.bus.alive(self.keys.alive("learner"), timeout_s=0.2) else "with no learner alive"
+            if why:
                 c.learner_wait_timeouts += 1
-                log.warning("lockstep training: no weights trained on episode %d after %.0f s; frame %d goes on with "
-                            "policy version %d", episode, self.cfg.po4ao.sync_timeout_s, obs.frame, runner.policy_version)
+                log.warning("lockstep training: no weights trained on episode %d %s; frame %d goes on with "
+                            "policy version %d", episode, why, obs.frame, runner.policy_version)
                 break
             time.sleep(0.005)
         waited = time.monotonic() - t0

@@ -194,3 +194,24 @@ def test_the_loop_waits_for_n_cycles_per_episode_and_two_runs_answer_the_same():
     assert [(v, who) for v, who, _ in again] == [(v, who) for v, who, _ in commands]
     for (_, _, a), (_, _, b) in zip(commands, again):
         np.testing.assert_array_equal(a, b)
+
+
+def test_with_no_learner_alive_the_actor_does_not_wait_out_the_timeout():
+    net = FakeNetwork()
+    cfg = _cfg(f"po4ao.cycles_per_episode={N}", "po4ao.sync_timeout_s=60")
+    plant = _Plant(net, cfg)
+    k = Keys(LOOP)
+    with FakeBus(net, role="actor", cfg=BusConfig(loop=LOOP)) as abus:
+        actor = ActorService(cfg, abus, k, ActorOptions(controller="po4ao", frames=30, wait_learner=0))
+        athread, aout = _start(actor)
+        assert plant.bus.wait_alive(k.alive_any("actor"), timeout_s=30)
+        for f in range(30):
+            plant.obs(f)
+            plant.cmd()
+        plant.obs(30)
+        athread.join(30)
+    plant.bus.close()
+    s = aout["summary"]
+    # episode 2 would wait for weights trained on episode 0: no learner is alive, so it goes on at once
+    assert (s["learner_waits"], s["learner_wait_timeouts"], s["frames"]) == (1, 1, 30)
+    assert s["learner_wait_s"] < 30  # not the 60 s timeout
