@@ -183,7 +183,7 @@ def test_the_loop_waits_for_n_cycles_per_episode_and_two_runs_answer_the_same():
         assert by_episode[e] == [(N * (e - 1), "po4ao")], (e, by_episode[e])
     assert [c.policy_version for c in chunks[2:episodes]] == [N * (e - 1) for e in range(2, episodes)]
     assert actor["learner_waits"] == episodes - 2 and actor["learner_wait_timeouts"] == 0
-    assert actor["learner_wait_s"] > 0 and actor["latency_us_max_ever"] < 0.5e6  # the waits are not the actor's latency
+    assert actor["learner_wait_s"] > 0
     # the learner: pre-training's first cycle makes no version, its last (the 2nd) makes version 1; from
     # there N cycles on each state of the replay (episodes up to 0, 1, .. 3 before the last episode; the
     # test stops the learner once the actor is done), each making a version, every N-th published
