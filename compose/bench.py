@@ -42,7 +42,7 @@ from po4ao.common.service.options import add_options, options_from_args
 
 from po4ao.analysis.bench import BEST_GAIN, LINEAR_ROWS, ROWS, RunResult, load_run, write_bench
 
-from .children import ChildFailed
+from .children import STOP_TIMEOUT_S, ChildFailed
 from .run import DEFAULT_SCAN, INTEGRATOR, PO4AO, Experiment, Phase, RunOptions, phases, plan_frames
 
 log = logging.getLogger("po4ao.compose")
@@ -76,6 +76,8 @@ class BenchOptions:
     """Where PO4AO's learner trains: auto (CUDA if present), cpu or cuda."""
     start_timeout_s: float = 180.0
     """Longest wait for the services' liveliness tokens [s]."""
+    stop_timeout_s: float = STOP_TIMEOUT_S
+    """Longest wait for a service to exit after SIGTERM (a learner finishes its cycle, then writes its checkpoint and summary) before it is killed [s]."""
     in_plant: bool = True
     """Integrator phases run as the plant's own integrator, no actor, no bus (the same residual sequence, ~2.5x the frames/s); --no-in-plant: over the bus."""
     rerun: list[str] = field(default_factory=list)
@@ -106,7 +108,8 @@ def run_options(opts: BenchOptions) -> RunOptions:
     actor = ([INTEGRATOR] if wanted & {INTEGRATOR, BEST_GAIN} else []) + [c for c in ROWS if c in wanted and c not in (INTEGRATOR, BEST_GAIN)]
     return RunOptions(train_episodes=opts.train_episodes, eval_episodes=opts.eval_episodes, reference_gain=opts.reference_gain,
                       gain_scan=list(opts.gain_scan) if BEST_GAIN in wanted else [], controllers=actor, paced=opts.paced,
-                      learner_device=opts.learner_device, start_timeout_s=opts.start_timeout_s, in_plant=opts.in_plant)
+                      learner_device=opts.learner_device, start_timeout_s=opts.start_timeout_s,
+                      stop_timeout_s=opts.stop_timeout_s, in_plant=opts.in_plant)
 
 
 @dataclass

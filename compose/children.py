@@ -35,6 +35,12 @@ def describe_exit(code: int | None) -> str:
     return f"exit code {code}"
 
 
+STOP_TIMEOUT_S = 60.0
+"""Default grace between SIGTERM and SIGKILL [s]: a learner stopping finishes its training cycle in
+flight and then writes its checkpoint (the whole replay) and summary; on a loaded machine that took
+longer than 20 s, and a service killed after it had written everything still failed its run."""
+
+
 class ChildFailed(RuntimeError):
     """A child exited when it should not have; the message names it, says how, and quotes its log."""
 
@@ -70,7 +76,7 @@ class Child:
         if self.proc.poll() is None:
             self.proc.send_signal(sig)
 
-    def stop(self, timeout: float = 20.0) -> int:
+    def stop(self, timeout: float = STOP_TIMEOUT_S) -> int:
         """SIGTERM and wait (the services flush telemetry and summaries on it); SIGKILL the whole
         process group after `timeout`."""
         if self.proc.poll() is None:
@@ -101,10 +107,12 @@ class Child:
 
 
 class Children:
-    """The children of one supervisor; `check()` raises ChildFailed for the first that died."""
+    """The children of one supervisor; `check()` raises ChildFailed for the first that died.
+    `stop_timeout_s`: how long each child has to exit after SIGTERM before it is killed."""
 
-    def __init__(self) -> None:
+    def __init__(self, stop_timeout_s: float = STOP_TIMEOUT_S) -> None:
         self.running: list[Child] = []
+        self.stop_timeout_s = stop_timeout_s
 
     def start(self, name: str, argv: list[str], log_path: Path, cpu: int | None = None) -> Child:
         child = Child(name, argv, log_path, cpu=cpu)
@@ -118,13 +126,13 @@ class Children:
             if code is not None and not (c in allow and code == 0):
                 raise ChildFailed(c, when)
 
-    def stop(self, child: Child, timeout: float = 20.0) -> int:
-        code = child.stop(timeout)
+    def stop(self, child: Child, timeout: float | None = None) -> int:
+        code = child.stop(self.stop_timeout_s if timeout is None else timeout)
         if child in self.running:
             self.running.remove(child)
         return code
 
-    def stop_all(self, timeout: float = 20.0) -> dict[str, int]:
+    def stop_all(self, timeout: float | None = None) -> dict[str, int]:
         """Stop every running child, newest first (the consumers before the plant they talk to)."""
         codes = {}
         for c in reversed(list(self.running)):
@@ -138,4 +146,4 @@ class Children:
         self.stop_all()
 
 
-__all__ = ["Child", "ChildFailed", "Children", "console_script", "describe_exit"]
+__all__ = ["STOP_TIMEOUT_S", "Child", "ChildFailed", "Children", "console_script", "describe_exit"]

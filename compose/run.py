@@ -51,7 +51,7 @@ from po4ao.common.service.options import add_options, options_from_args
 from po4ao.learner.options import LearnerOptions
 from po4ao.plant.options import PlantOptions
 
-from .children import ChildFailed, Children, describe_exit
+from .children import STOP_TIMEOUT_S, ChildFailed, Children, describe_exit
 from .in_plant import LogProgress, can_run_in_plant
 from .launch import Watch, core_plan, new_loop_name, plant_endpoint, service_argv, start_services
 
@@ -89,6 +89,8 @@ class RunOptions:
     """Extra Zenoh endpoints every service connects to (e.g. a router shared with a viewer)."""
     start_timeout_s: float = 180.0
     """Longest wait for the services' liveliness tokens [s]."""
+    stop_timeout_s: float = STOP_TIMEOUT_S
+    """Longest wait for a service to exit after SIGTERM (a learner finishes its cycle, then writes its checkpoint and summary) before it is killed [s]."""
     in_plant: bool = True
     """Integrator phases run as the plant's own integrator, no actor, no bus (the same residual sequence, ~2.5x the frames/s; lockstep, no fault injection); --no-in-plant: over the bus."""
 
@@ -215,7 +217,7 @@ class Experiment:
         rec: dict[str, Any] = {"controller": ph.controller, "gain": ph.gain, "in_plant": False, "endpoint": ep, "children": {}}
         self.record["phases"][ph.label] = rec
         started = time.monotonic()
-        with Children() as children, Watch(loop, connect) as watch:
+        with Children(self.opts.stop_timeout_s) as children, Watch(loop, connect) as watch:
             svc = out / "services"
             wanted = start_services(
                 children, config_path=out / "config.toml", loop=loop, endpoint=ep, connect=self.opts.connect,
@@ -258,7 +260,7 @@ class Experiment:
         rec: dict[str, Any] = {"controller": ph.controller, "gain": ph.gain, "in_plant": True, "children": {}}
         self.record["phases"][ph.label] = rec
         started = time.monotonic()
-        with Children() as children:
+        with Children(self.opts.stop_timeout_s) as children:
             plant = children.start("plant", argv, log_path, cpu=self.cores["plant"])
             rec["children"] = {"plant": {"pid": plant.pid, "argv": plant.argv}}
             self._write_record()

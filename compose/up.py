@@ -23,7 +23,7 @@ from po4ao.common import config as config_mod
 from po4ao.common.transport.bus_types import DEFAULT_ENDPOINT
 from po4ao.common.rerun_log import Fleet, parse_target
 
-from .children import ChildFailed, Children, console_script
+from .children import STOP_TIMEOUT_S, ChildFailed, Children, console_script
 from .launch import Watch, core_plan, start_services
 from po4ao.actor.options import CONTROLLERS, ActorOptions
 from po4ao.common.service.options import add_options, options_from_args
@@ -52,6 +52,8 @@ class UpOptions:
     """Where the learner trains: auto (CUDA if present), cpu or cuda."""
     start_timeout_s: float = 180.0
     """Longest wait for the services' liveliness tokens [s]."""
+    stop_timeout_s: float = STOP_TIMEOUT_S
+    """Longest wait for a service to exit after SIGTERM (a learner finishes its cycle, then writes its checkpoint and summary) before it is killed [s]."""
     console: bool = False
     """Serve the operator console too (`po4ao console`, on 127.0.0.1) and print its URL."""
     console_port: int = CONSOLE_PORT
@@ -97,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     fleet = Fleet(rerun)
     if fleet.url:
         print(f"po4ao up: rerun recording {rerun.recording_id} at {fleet.url}", flush=True)
-    with cli.stop_on_signals() as stop, Children() as children:
+    with cli.stop_on_signals() as stop, Children(opts.stop_timeout_s) as children:
         try:
             with Watch(opts.loop, [opts.listen, *opts.connect]) as watch:
                 wait = opts.start_timeout_s
