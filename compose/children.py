@@ -37,8 +37,9 @@ def describe_exit(code: int | None) -> str:
 
 STOP_TIMEOUT_S = 60.0
 """Default grace between SIGTERM and SIGKILL [s]: a learner stopping finishes its training cycle in
-flight and then writes its checkpoint (the whole replay) and summary; on a loaded machine that took
-longer than 20 s, and a service killed after it had written everything still failed its run."""
+flight and then writes its checkpoint and summary; on a loaded machine, when a checkpoint held the
+whole replay, that took longer than 20 s, and a service killed after it had written everything
+still failed its run."""
 
 
 class ChildFailed(RuntimeError):

@@ -34,6 +34,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import shutil
 import sys
 import threading
 import time
@@ -48,6 +49,7 @@ from po4ao.common.rerun_log import Fleet, RerunTarget, parse_target
 
 from po4ao.actor.options import CONTROLLERS, ActorOptions
 from po4ao.common.service.options import add_options, options_from_args
+from po4ao.learner.checkpoint import episode_dir
 from po4ao.learner.options import LearnerOptions
 from po4ao.plant.options import PlantOptions
 
@@ -191,6 +193,7 @@ class Experiment:
                      *(logs / f"{s}-{label}.log" for s in self.SERVICES),
                      *svc.glob(f".learner-{label}.ckpt.*.tmp"), self.telemetry_path(label)):
             path.unlink(missing_ok=True)
+        shutil.rmtree(episode_dir(svc / f"learner-{label}.ckpt"), ignore_errors=True)  # its replay episodes
 
     def in_plant(self, ph: Phase) -> bool:
         """Whether phase `ph` runs inside the plant's process (--in-plant, and the standalone plant

@@ -25,7 +25,7 @@ class LearnerOptions:
     precision: str = field(default="auto", metadata={"choices": PRECISIONS})
     """Training arithmetic: bf16 autocast or fp32; auto = bf16 where the CPU (amx_bf16 / avx512_bf16) or the GPU runs it natively, else fp32 (weights, optimiser and losses stay fp32)."""
     checkpoint: Path | None = None
-    """Resume from this file if it exists; save there every --checkpoint-every seconds and at exit (a local file of ours only: it is unpickled when loaded)."""
+    """Resume from this file if it exists; save there every --checkpoint-every seconds and at exit, the replay's episodes in FILE.episodes/ beside it (a local file of ours only: it is unpickled when loaded)."""
     checkpoint_every: float = 30.0
     """Time between checkpoints (0: after every cycle) [s]."""
     max_versions: int | None = None

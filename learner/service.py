@@ -12,7 +12,8 @@ a resumed version, number after the newest version on the loop; then the main th
 accepted chunks into the Trainer before every cycle and, once the warm-up episodes are in, runs
 training cycles back to back (new data or not: the model and the policy keep improving on the
 replay); after each it publishes `PolicyWeights` (version = trainer.version, increasing across
-restarts) and checkpoints every `--checkpoint-every` seconds and at exit. With lockstep training
+restarts) and checkpoints every `--checkpoint-every` seconds and at exit (the models in the file, each
+replay episode once in `<checkpoint>.episodes/`: a periodic save writes a few MB). With lockstep training
 (`po4ao.cycles_per_episode` N > 0) it runs N cycles on each state of the replay, publishes the N-th
 only and waits for the next episode; the actor waits for those weights at its episode boundaries. Status (~1 Hz: replay,
 version, losses, cycle time, gaps, rejections) comes from its own thread.

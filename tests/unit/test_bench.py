@@ -415,6 +415,15 @@ def test_take_phases_links_the_telemetry_summaries_and_logs_of_the_phases_named(
     run_mod.Experiment(config_mod.load("tiny"), RunOptions(), new, progress=False).clear_phase("integrator")
     assert not [f for f in new.rglob("*") if f.is_file()]
     assert {f: (f.stat().st_mtime_ns, f.read_text()) for f in base.rglob("*") if f.is_file()} == before
+    # PO4AO's phase run again: its learner checkpoint and the checkpoint's replay episodes go (a
+    # learner left with them would resume on top of the old run)
+    for name in ("services/learner-po4ao.ckpt", "services/learner-po4ao.ckpt.episodes/policy-3-ab.npz",
+                 "services/learner-seed2.ckpt.episodes/policy-3-ab.npz"):
+        (new / name).parent.mkdir(parents=True, exist_ok=True)
+        (new / name).write_text(name)
+    run_mod.Experiment(config_mod.load("tiny"), RunOptions(), new, progress=False).clear_phase("po4ao")
+    assert sorted(str(p.relative_to(new / "services")) for p in (new / "services").rglob("*")) == [
+        "learner-seed2.ckpt.episodes", "learner-seed2.ckpt.episodes/policy-3-ab.npz"]  # another phase's stay
 
 
 @pytest.mark.parametrize("option, value, named", [
