@@ -296,15 +296,16 @@ class PO4AOConfig:
     """Lockstep training: the learner trains this many cycles on each new policy episode and the loop waits for them, so a run's PO4AO does not depend on the host's speed (0: the learner trains freely beside the loop, as on sky; lockstep plant only) [cycles]."""
     sync_timeout_s: float = 600.0
     """With cycles_per_episode: the longest the loop waits at an episode boundary for the learner's weights before it goes on with the policy it has [s]."""
-    # options under trial (docs/algorithm.md): each off by default, kept only where the bench shows it helps
+    # options under trial (docs/algorithm.md): each off by default, kept (made the default) only where
+    # the bench shows it helps on average and hurts no scenario by more than its run-to-run spread
     bootstrap: bool = False
     """Train each dynamics member on its own bootstrap resample of every step's batch (PETS) [-]."""
     rollout_member: str = "mean"
     """Next state of the policy's model rollout: 'mean' of the ensemble, a 'random' member per sample and step, or 'mean-penalty' [-]."""
     disagreement_penalty: float = 0.0
     """With rollout_member 'mean-penalty': weight of the members' prediction variance in the policy loss (normalised units) [-]."""
-    policy_ema: float = 0.0
-    """Decay beta of the published exponential moving average of the policy weights, updated every policy step (0: publish the raw weights) [-]."""
+    policy_ema: float = 0.95
+    """Decay beta of the published exponential moving average of the policy weights, updated every policy step (0: publish the raw weights; 0.95 was better in all 18 paired runs of the controller bench) [-]."""
     policy_lr_after_pretrain: float = 0.0
     """Adam learning rate of the policy once pre-training is over (0: learning_rate) [-]."""
     dither_fraction: float = 0.0
@@ -403,6 +404,12 @@ class Config:
         if mg.psd_segment < 16 or not 0.0 < mg.noise_band < 1.0:
             raise ConfigError("modal_gains: need psd_segment >= 16 frames and 0 < noise_band < 1")
         return self
+
+
+FORMER_DEFAULTS: dict[str, Any] = {"po4ao.policy_ema": 0.0}
+"""{dotted key: the value a run written before the key existed ran with}, for the keys whose default
+changed after they were added (an option made the default once the bench kept it): a config file
+without such a key is read as that value by `po4ao bench`'s resume, not as today's default."""
 
 
 # ---------------------------------------------------------------------------------------------

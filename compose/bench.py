@@ -163,16 +163,17 @@ def _flat_toml(text: str) -> dict[str, Any]:
 
 def config_differences(a: str, b: str, *, new_defaults: bool = False) -> list[str]:
     """The dotted keys whose values differ between two config TOML texts (present in one only
-    included). new_defaults: leave out the keys only `b` has that hold their default value there (an
-    option a later po4ao added, off by default: the run of `a` ran as if it had it)."""
+    included). new_defaults: leave out the keys only `b` has that hold there the value the run of
+    `a` had without them (an option a later po4ao added, off by default: its default, or for an
+    option made the default later, its value before, `config.FORMER_DEFAULTS`)."""
     try:
         fa, fb = _flat_toml(a), _flat_toml(b)
     except tomllib.TOMLDecodeError:
         return ["its text (not TOML)"]
     keys = {k for k in fa.keys() | fb.keys() if fa.get(k, ...) != fb.get(k, ...)}
     if new_defaults:
-        default = _flat_toml(config_mod.to_toml(config_mod.Config()))
-        keys = {k for k in keys if k in fa or k not in default or fb[k] != default[k]}
+        before = {**_flat_toml(config_mod.to_toml(config_mod.Config())), **config_mod.FORMER_DEFAULTS}
+        keys = {k for k in keys if k in fa or k not in before or fb[k] != before[k]}
     return sorted(keys)
 
 

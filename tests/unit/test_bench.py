@@ -368,6 +368,20 @@ def test_resume_takes_a_folder_from_before_an_option_was_added_only_if_it_is_at_
     assert r.status == "conflict" and "not TOML" in r.reason
 
 
+def test_a_folder_from_before_an_option_became_the_default_resumes_only_with_the_option_off(tmp_path):
+    """policy_ema was added off (0) and later made 0.95 by default: a folder written before the key
+    existed ran without the average, so it is not this bench's run at today's default, and it is
+    with --set po4ao.policy_ema=0."""
+    cfg = config_mod.load("tiny")
+    assert cfg.po4ao.policy_ema == 0.95 and config_mod.FORMER_DEFAULTS["po4ao.policy_ema"] == 0.0
+    toml = config_mod.to_toml(cfg)
+    older = "\n".join(line for line in toml.splitlines() if not line.startswith("policy_ema"))
+    r = resume_state(_folder(tmp_path / "old", older), toml, PHASES, 1200, 800, OPTIONS)
+    assert r.status == "conflict" and "po4ao.policy_ema" in r.reason and "--rerun po4ao" in r.reason
+    cfg.po4ao.policy_ema = 0.0
+    assert resume_state(tmp_path / "old", config_mod.to_toml(cfg), PHASES, 1200, 800, OPTIONS).status == "done"
+
+
 def test_linear_from_takes_the_linear_phases_of_a_run_that_differs_only_in_po4aos_options(tmp_path):
     cfg = config_mod.load("tiny")
     base = _folder(tmp_path / "base", config_mod.to_toml(cfg))

@@ -29,7 +29,8 @@ BASIS = np.linalg.qr(np.random.default_rng(1).standard_normal((N_ACT, N_ACT)))[0
 
 def _trainer(**kw) -> Trainer:
     hp = config.PO4AOConfig(episode_frames=60, warmup_episodes=2, history=3, filters=4, ensemble=3,
-                            pretrain_cycles=2, dynamics_steps=3, policy_steps=3, batch_size=8, seed=3)
+                            pretrain_cycles=2, dynamics_steps=3, policy_steps=3, batch_size=8, seed=3,
+                            policy_ema=0.0)  # every option off: the algorithm without them
     for name, v in kw.items():
         setattr(hp, name, v)
     t = Trainer(hp, MASK, BASIS, N_ACT - 4, leak=1.0, seed=0)
