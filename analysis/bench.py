@@ -37,6 +37,7 @@ from matplotlib.figure import Figure
 
 from po4ao.common import config as config_mod
 from po4ao.common import metrics
+from po4ao.plant.optical_gains import MODE_GROUPS
 
 from . import figures
 from .compare import best_of, is_integrator, is_linear, jsonable
@@ -212,6 +213,7 @@ def seed_rows(run: RunResult, controllers: Sequence[str] = ROWS) -> dict[str, An
             "strehl_ratio_integrator": ratio(m.get("strehl_1450"), ref and ref.get("strehl_1450")),
             "frames_to_beat": None,
             "modal_variance": m.get("modal_variance"),
+            "optical_gain_median": m.get("optical_gain_median"),
         }
         if row == CANDIDATE:
             out["frames_to_beat"], out["frames_to_beat_reason"] = beat_best_linear(run, best)
@@ -243,6 +245,8 @@ def scenario_table(runs: Sequence[RunResult], controllers: Sequence[str] = ROWS)
         entry: dict[str, Any] = {"label": [g and g["label"] for g in got], "gain": [g and g["gain"] for g in got]}
         for k in METRICS:
             entry[k] = aggregate([g and g[k] for g in got])
+        groups = [g.get("optical_gain_median") or {} if g else {} for g in got]
+        entry["optical_gain"] = {k: aggregate([gr.get(k) for gr in groups]) for k in MODE_GROUPS if any(k in gr for gr in groups)}
         mv = [np.asarray(g["modal_variance"], float) for g in got if g and g.get("modal_variance")]
         entry["modal_variance"] = np.mean(mv, axis=0).tolist() if mv and len({len(v) for v in mv}) == 1 else None
         if row == CANDIDATE:
@@ -382,6 +386,23 @@ def table_lines(t: Mapping[str, Any]) -> list[str]:
     return lines
 
 
+def optical_gain_lines(t: Mapping[str, Any]) -> list[str]:
+    """The sensor's median optical gain per KL mode group under each controller (the plant's probes over
+    the evaluation window, `plant.optical_gain_every`); nothing where no run probed."""
+    rows = {row: e["optical_gain"] for row, e in t["rows"].items() if e.get("optical_gain")}
+    if not rows:
+        return []
+    groups = [k for k in MODE_GROUPS if any(k in g for g in rows.values())]
+    def span(k: str) -> str:
+        a, b = MODE_GROUPS[k]
+        return f"{a}-{b - 1}" if b is not None else f"{a}-{(t.get('n_controlled') or 0) - 1}" if t.get("n_controlled") else f"{a}-"
+    lines = ["", "Median optical gain of the sensor per KL mode group (0-based modes), under each controller:", "",
+             "| controller | " + " | ".join(f"{k} ({span(k)})" for k in groups) + " |", "| --- |" + " ---: |" * len(groups)]
+    for row, g in rows.items():
+        lines.append(f"| {row} | " + " | ".join(_num(g.get(k), ".2f") for k in groups) + " |")
+    return lines
+
+
 def markdown(bench: Mapping[str, Any]) -> str:
     """bench.md: the protocol, then per scenario its table, the best linear pick, PO4AO against the
     reference integrator beside the paper's on-sky numbers, and its figure; the summary figure last."""
@@ -409,6 +430,7 @@ def markdown(bench: Mapping[str, Any]) -> str:
             picks.setdefault(str(label), []).append(str(seed))
         lines += ["", "Best linear controller: " + "; ".join(f"`{k}` (seed {', '.join(v)})" for k, v in picks.items())
                   + f". Open loop {_num(t['open_loop_nm_rms'], '.1f')} nm rms."]
+        lines += optical_gain_lines(t)
         cand = t["rows"].get(CANDIDATE)
         if cand is not None and cand["strehl_ratio_integrator"]["n"]:
             sky = t.get("on_sky")

@@ -33,7 +33,8 @@ PASSTHROUGH_KEYS = ("latency_us_p50", "latency_us_p99", "latency_us_max", "dropp
                     "rejected_cmds", "cmd_frames", "held_frames", "injected_drops", "frames_per_s",
                     "saturation_fraction", "mode",
                     "window_frames", "window_dropped_frames", "window_policy_frames",
-                    "window_latency_us_p50", "window_latency_us_p99", "window_latency_us_max")
+                    "window_latency_us_p50", "window_latency_us_p99", "window_latency_us_max",
+                    "optical_gain_probes", "optical_gain", "optical_gain_median")
 """Keys of the plant's summary copied as they are into a controller's metrics (when present)."""
 
 

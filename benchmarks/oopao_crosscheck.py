@@ -47,6 +47,7 @@ import numpy as np  # noqa: E402
 from po4ao.common import config as config_mod  # noqa: E402
 from po4ao.common.config import ARCSEC  # noqa: E402
 from po4ao.common.service.options import add_options, options_from_args  # noqa: E402
+from po4ao.plant.optical_gains import optical_gains  # noqa: E402
 from po4ao.plant.service import build_system  # noqa: E402
 from po4ao.plant.stepper import SystemStepper, run_standalone  # noqa: E402
 
@@ -55,7 +56,7 @@ log = logging.getLogger("oopao_crosscheck")
 SCENARIO = "nominal"
 CROSSCHECK = (
     "telescope.diameter_m=1.52", "telescope.central_obstruction=0.0", "telescope.n_pupil_px=64",
-    "wfs.n_sub=16", "wfs.modulation_lambda_over_d=5.0", "wfs.n_modulation_points=16", "wfs.noise=false",
+    "wfs.n_sub=16", "wfs.modulation_lambda_over_d=5.0", "wfs.n_modulation_points=32", "wfs.noise=false",
     "dm.n_act_across=17", "dm.n_valid=241", "dm.pupil_pitches=16.0", "dm.coupling=0.36",
     "control.n_controlled_modes=209", "control.leak=1.0", "loop.delay_frames=2", "loop.loop_hz=500.0",
     "atmosphere.L0_m=30.0", "atmosphere.cn2_fractions=[0.45, 0.1, 0.1, 0.25, 0.1]",
@@ -65,7 +66,7 @@ CROSSCHECK = (
 )
 """OOPAO's PAPYRUS-like model as `--set` overrides on `nominal` (no vibrations there)."""
 
-MODELS = ("fast", "diffractive", "oopao")
+MODELS = ("convolutional", "fast", "diffractive", "oopao")
 PROBE_MODES = (0, 1, 4, 19, 49, 99, 149, 199)
 """KL modes (0-based) whose optical gain is probed after each run."""
 
@@ -112,30 +113,6 @@ def config_of(model: str, r0_m: float, gain: float, seed: int, extra: list[str] 
     which = ['plant.backend="oopao"'] if model == "oopao" else ['plant.backend="native"', f'wfs.model="{model}"']
     return config_mod.load(SCENARIO, [*CROSSCHECK, *which, f"atmosphere.seeing_arcsec={seeing_of(r0_m)!r}",
                                       f"control.gain={gain!r}", f"plant.seed={seed}", *extra])
-
-
-def probe_opd(system: Any, command: np.ndarray) -> np.ndarray:
-    """The DM's optical path of a command on the pupil grid, either backend [m]."""
-    if hasattr(system, "mode_opd"):  # OOPAO
-        out = np.zeros((system.pupil.n_px, system.pupil.n_px))
-        out[system.pupil.mask] = system.mode_opd(command[:, None])[:, 0]
-        return out
-    return system.dm.opd(command) * system.pupil.mask
-
-
-def optical_gains(system: Any, residual: np.ndarray, modes: list[int]) -> list[float]:
-    """Each mode's push-pull response around `residual` [m] (a closed-loop residual map) over its
-    calibration (flat wavefront): the pyramid's optical gain [-], noise off."""
-    cal = system.calibration
-    amp = system.cfg.wfs.calibration_amplitude_nm
-    if hasattr(system, "mode_opd"):
-        system.dm.oopao.coefs = np.zeros(len(system.dm.order))  # `measure` adds the DM's shape: flat here
-    out = []
-    for k in modes:
-        probe = probe_opd(system, amp * cal.modal_basis[:, k])
-        ds = system.measure(residual + probe, noise=False) - system.measure(residual - probe, noise=False)
-        out.append(float(cal.modal_reconstructor[k] @ ds / (2 * amp)))
-    return out
 
 
 def spectrum(system: Any) -> dict[str, Any]:
@@ -213,7 +190,7 @@ def crosscheck(opts: CrosscheckOptions, rec: Records) -> None:
                         bar.set_description(f"{model} r0={r0:.2f} g={g} seed {seed}")
                         system.cfg.control.gain, system.cfg.plant.seed = g, seed  # the stepper reads both
                         s = run_standalone(system.cfg, opts.frames, progress=False, stats_from=opts.discard, system=system)
-                        og = optical_gains(system, system.last_residual.copy(), modes)
+                        og = optical_gains(system, system.last_residual.copy(), modes).tolist()
                         run = {"model": model, "r0_m": r0, "gain": g, "seed": seed, "frames": opts.frames,
                                "discard": opts.discard, "residual_nm": s["residual_nm_rms"],
                                "open_loop_nm": s["open_loop_nm_rms"], "oracle_nm": s["oracle_nm_rms"],
@@ -254,7 +231,7 @@ def time_fps(opts: CrosscheckOptions, rec: Records) -> None:
 
 # -- tables ------------------------------------------------------------------------------------------------
 
-NAMES = {"fast": "fast", "diffractive": "diffractive", "oopao": "OOPAO"}
+NAMES = {"convolutional": "convolutional", "fast": "fast", "diffractive": "diffractive", "oopao": "OOPAO"}
 
 
 def _rms(x: list[float]) -> float:

@@ -78,20 +78,26 @@ class DMConfig:
     """Optical path difference at an actuator for a unit command [m]; commands clamp to +-1."""
 
 
+WFS_MODELS = ("convolutional", "fast", "diffractive")
+"""The pyramid's optical models (plant/sim/convolutional_pyramid.py, pyramid.py)."""
+
+
 @dataclass
 class WFSConfig:
     """The modulated pyramid wavefront sensor and its detector (OCAM2K EMCCD)."""
 
-    model: str = "fast"
-    """Optical model: 'fast' (geometric modulated pyramid) or 'diffractive' (Fourier optics)."""
+    model: str = "convolutional"
+    """Optical model: 'convolutional' (Fourier-optics linear model whose optical gains follow the residual's PSF), 'fast' (geometric) or 'diffractive' (full Fourier optics)."""
     modulation_lambda_over_d: float = 5.0
     """Modulation radius [lambda/D] at the central wavelength."""
     band_nm: list[float] = field(default_factory=lambda: [400.0, 900.0])
     """Sensing band [nm]; its centre is the model's wavelength."""
     n_sub: int = 30
     """Detector pixels across each pupil image (subapertures across the pupil) [-]."""
-    n_modulation_points: int = 16
-    """Points on the modulation circle (diffractive model) [-]."""
+    n_modulation_points: int = 0
+    """Points on the modulation circle (diffractive, convolutional and OOPAO models; 0: OOPAO's rule, 4 ceil(2 pi R / 4), one per lambda/D of the perimeter: 32 at 5 lambda/D) [-]."""
+    psf_frames: int = 10
+    """Loop frames whose mean residual PSF sets the convolutional model's optical gains [-]."""
     throughput: float = 0.2
     """Telescope + bench + detector quantum efficiency to the WFS [-]."""
     read_noise_e: float = 0.3
@@ -102,6 +108,16 @@ class WFSConfig:
     """Photon and detector noise on (off for calibration checks)."""
     calibration_amplitude_nm: float = 1.0
     """Push-pull amplitude of each KL mode for the interaction matrix [nm rms] (small: the pyramid's linear regime)."""
+
+    @property
+    def modulation_points(self) -> int:
+        """Points on the modulation circle the models use: n_modulation_points, or OOPAO's rule when 0 [-].
+        Fewer than one per lambda/D of the perimeter leave the points apart by more than the PSF's core:
+        at 16 points on 5 lambda/D, two of them sit on the facets' edges and both Fourier models give
+        tip/tilt a calibration response ~2x a continuous modulation's and optical gains ~0.35 lower."""
+        if self.n_modulation_points > 0:
+            return self.n_modulation_points
+        return 4 * math.ceil(2 * math.pi * self.modulation_lambda_over_d / 4)
 
     @property
     def wavelength_m(self) -> float:
@@ -239,6 +255,8 @@ class PlantConfig:
     """Fault injection: share of the actor's commands the plant discards as if late, in bursts (seeded by plant.seed; lockstep and realtime) [-]."""
     inject_drop_burst: int = 1
     """Fault injection: the longest burst of discarded commands; each burst is 1 .. this many frames [frames]."""
+    optical_gain_every: int = 1000
+    """Measure the sensor's optical gains (noise-free push-pull of every controlled mode around the loop's residual; the loop's frames are unchanged) every this many frames of the statistics window, lockstep and standalone runs only: a probe takes ~0.1 s on PAPYRUS's convolutional model (0: never) [frames]."""
     # -- plant backend (OOPAO plant) --
     backend: str = "native"
     """The optical model: 'native' (the plant's own simulation) or 'oopao' (OOPAO's, pip install po4ao[oopao])."""
@@ -345,8 +363,12 @@ class Config:
         v = self.vibration
         if not len(v.frequencies_hz) == len(v.amplitudes_nm) == len(v.angles_deg):
             raise ConfigError("vibration: frequencies_hz, amplitudes_nm and angles_deg need one entry per line")
-        if w.model not in ("fast", "diffractive"):
-            raise ConfigError(f"wfs.model must be 'fast' or 'diffractive', not {w.model!r}")
+        if w.model not in WFS_MODELS:
+            raise ConfigError(f"wfs.model must be one of {', '.join(map(repr, WFS_MODELS))}, not {w.model!r}")
+        if w.n_modulation_points < 0:
+            raise ConfigError(f"wfs.n_modulation_points must be >= 0 (0: OOPAO's rule), not {w.n_modulation_points}")
+        if w.psf_frames < 1:
+            raise ConfigError(f"wfs.psf_frames must be >= 1, not {w.psf_frames}")
         if t.n_pupil_px % w.n_sub:
             raise ConfigError(f"telescope.n_pupil_px ({t.n_pupil_px}) must be a multiple of wfs.n_sub ({w.n_sub})")
         if w.n_sub < self.dm.pupil_pitches - 1:
@@ -357,6 +379,8 @@ class Config:
             raise ConfigError(f"plant.mode must be 'lockstep' or 'realtime', not {self.plant.mode!r}")
         if not 0.0 <= self.plant.inject_drop_fraction < 1.0:
             raise ConfigError(f"plant.inject_drop_fraction must be in [0, 1), not {self.plant.inject_drop_fraction}")
+        if self.plant.optical_gain_every < 0:
+            raise ConfigError(f"plant.optical_gain_every must be >= 0 (0: never), not {self.plant.optical_gain_every}")
         if self.plant.inject_drop_burst < 1:
             raise ConfigError(f"plant.inject_drop_burst must be >= 1, not {self.plant.inject_drop_burst}")
         if self.plant.backend not in ("native", "oopao"):  # plant backend (OOPAO plant)

@@ -175,7 +175,7 @@ def build_objects(cfg: Config) -> dict[str, Any]:
                                     coordinates=geometry.positions * pitch, pitch=pitch, print_dm_properties=False)
         wfs = oo["Pyramid"](nSubap=w.n_sub, telescope=tel, modulation=w.modulation_lambda_over_d, lightRatio=0.5,
                             n_pix_separation=2, n_pix_edge=1, postProcessing="slopesMaps_incidence_flux",
-                            nTheta_user_defined=w.n_modulation_points)
+                            nTheta_user_defined=w.modulation_points)
         wfs.nJobs = 1  # a thread pool per frame costs more than it saves on a small pupil
         # the plant's flux budget and detector, in OOPAO's units (flux: photons / s / m^2 over the pupil)
         photons = photons_per_frame(cfg.star.magnitude, cfg.star.zero_point_ph_s_m2_nm, w.band_nm, t.diameter_m,

@@ -545,7 +545,10 @@ def _serve(inv: Invocation, make_system: Callable[[config_mod.Config], Any] = bu
         with Recorder("plant", inv.rerun) as recorder, Bus(inv.bus_cfg, role="plant") as bus:
             if opts.rt_priority is not None:
                 lower_this_thread(opts.rt_priority)  # Zenoh's threads, started at +1, now preempt the loop
-            stepper = SystemStepper(system, frames=opts.frames, telemetry=telemetry, stats_from=opts.stats_from)
+            # A probe stalls the loop for its push-pulls: realtime ticks would be missed.
+            probes = 0 if cfg.plant.mode == "realtime" else None
+            stepper = SystemStepper(system, frames=opts.frames, telemetry=telemetry, stats_from=opts.stats_from,
+                                    optical_gain_every=probes)
             return PlantService(stepper, bus, inv.bus_cfg, opts, recorder=recorder, stop=inv.stop).run()
     finally:
         if telemetry is not None:

@@ -21,6 +21,7 @@ from po4ao.common.control.integrator import Integrator, integrator_step
 from po4ao.common.telemetry import TelemetryWriter
 from po4ao.common.transport.messages import APPLIED_SOURCES
 
+from .optical_gains import group_medians, optical_gains
 from .sim.system import AOSystem, Frame
 
 log = logging.getLogger("po4ao.plant")
@@ -41,7 +42,7 @@ class SystemStepper:
     """
 
     def __init__(self, system: AOSystem, frames: int | None = None, telemetry: TelemetryWriter | None = None,
-                 stats_from: int | None = None):
+                 stats_from: int | None = None, optical_gain_every: int | None = None):
         self.system = system
         self.frames = frames
         if stats_from is not None and frames is not None and not 0 <= stats_from < frames:
@@ -52,6 +53,10 @@ class SystemStepper:
         self.integrator = Integrator(system.geometry.n_valid, cfg.control.gain, cfg.control.leak)
         """The internal (RTC) integrator: standalone controller and safe mode."""
         self.telemetry = telemetry
+        self.optical_gain_every = cfg.plant.optical_gain_every if optical_gain_every is None else optical_gain_every
+        """Probe the sensor's optical gains every this many frames of the statistics window (0: never) [frames]."""
+        self.optical_gains: list[tuple[int, np.ndarray]] = []
+        """(frame, optical gain of every controlled mode) of each probe so far."""
         # Per-frame figures are kept as arrays only for a run of known length; the summary comes from
         # running sums over the statistics window, so an endless service holds constant memory.
         self._series = {k: np.zeros(frames) for k in ROW_KEYS} if frames is not None else None
@@ -121,6 +126,7 @@ class SystemStepper:
         """Frame 0 of a fresh run (config's seed by default)."""
         self.current = self.system.reset(self.system.cfg.plant.seed if seed is None else seed)
         self.integrator.reset()
+        self.optical_gains = []
         self.applied_command[:] = 0.0
         self.applied_source, self.applied_frame = "none", -1
         self._t0 = time.perf_counter()
@@ -140,6 +146,7 @@ class SystemStepper:
         if self.system.delay < 2:
             return False
         self._prefetched_products = self._frame_products(self.current)  # taken before the system moves on
+        self._maybe_probe()
         if self.n_recorded + 1 == self.stats_from:
             self.system.science.reset()  # the long exposure covers the statistics window only
         self._prefetched = self.system.step_ahead()
@@ -172,10 +179,19 @@ class SystemStepper:
             self.system.queue(command)
             self.current, self._prefetched = self._prefetched, None
             return self.current
+        self._maybe_probe(recorded=True)
         if self.n_recorded == self.stats_from:
             self.system.science.reset()  # the long exposure covers the statistics window only
         self.current = self.system.step(command)
         return self.current
+
+    def _maybe_probe(self, recorded: bool = False) -> None:
+        """Probe the optical gains around the current frame's residual when the schedule says so (the
+        system still holds that frame's residual: before `step`, or before `step_ahead` moves it on)."""
+        t = self.n_recorded - (1 if recorded else 0)  # the current frame's number
+        every = self.optical_gain_every
+        if every > 0 and t >= self.stats_from and (t - self.stats_from) % every == 0:
+            self.optical_gains.append((t, optical_gains(self.system, self.system.last_residual)))
 
     def _frame_products(self, f: Frame) -> tuple | None:
         """What the telemetry keeps of frame f from the system's state: its modal residual and PSF cut-out."""
@@ -258,6 +274,11 @@ class SystemStepper:
             "leak": s.cfg.control.leak,
             "seed": s.cfg.plant.seed,
         }
+        if self.optical_gains:
+            g = np.array([gains for _, gains in self.optical_gains])
+            out["optical_gain_probes"] = len(self.optical_gains)
+            out["optical_gain"] = np.median(g, axis=0).round(4).tolist()
+            out["optical_gain_median"] = {k: round(v, 4) for k, v in group_medians(np.median(g, axis=0)).items()}
         return out
 
     def finish(self, extra: dict[str, Any] | None = None) -> dict[str, Any]:

@@ -26,6 +26,7 @@ from .detector import EMCCD, photons_per_frame
 from .dm import DeformableMirror
 from .modal_basis import MODE_RMS_M, kl_basis, pupil_phase_covariance
 from .pupil import Pupil
+from .convolutional_pyramid import ConvolutionalPyramid
 from .pyramid import DiffractivePyramid, GeometricPyramid, slopes
 from .science import ScienceCamera
 from .vibration import Vibrations
@@ -98,8 +99,11 @@ class AOSystem:
         )
         if w.model == "fast":
             self.wfs = GeometricPyramid(self.pupil, w.n_sub, w.modulation_lambda_over_d, w.wavelength_m)
+        elif w.model == "convolutional":
+            self.wfs = ConvolutionalPyramid(self.pupil, w.n_sub, w.modulation_lambda_over_d, w.wavelength_m,
+                                            w.modulation_points, w.psf_frames)
         else:
-            self.wfs = DiffractivePyramid(self.pupil, w.n_sub, w.modulation_lambda_over_d, w.wavelength_m, w.n_modulation_points,
+            self.wfs = DiffractivePyramid(self.pupil, w.n_sub, w.modulation_lambda_over_d, w.wavelength_m, w.modulation_points,
                                           cfg.dm.pupil_pitches, t.diameter_m / r0_at(a.r0_m, w.wavelength_m))
         self.detector = EMCCD(w.read_noise_e, w.emccd_excess_noise)
         self.photons = photons_per_frame(
@@ -139,6 +143,8 @@ class AOSystem:
         self._rng = np.random.default_rng(noise)
         self.dm.reset()
         self.science.reset()
+        if isinstance(self.wfs, ConvolutionalPyramid):
+            self.wfs.reset()
         n_act = self.geometry.n_valid
         self._pending = collections.deque([np.zeros(n_act)] * (self.delay - 1))
         self.frame = 0
@@ -207,6 +213,8 @@ class AOSystem:
         residual = np.empty_like(turb)
         open_m, res_m = _residual(turb, self.dm.opd(applied), self._mask, residual)  # masks turb in place too
         self.last_residual = residual
+        if isinstance(self.wfs, ConvolutionalPyramid):  # its optical gains follow the loop's residual
+            self.wfs.follow(residual)
         o = self.reconstruct(self.measure(residual))
         open_nm = open_m * 1e9
         fitted = self._ctrl_basis_t @ self.dm.project(turb) / (self._n_pix * MODE_RMS_M**2)  # [nm], 1 nm rms modes

@@ -8,9 +8,11 @@ import pytest
 from po4ao.plant.sim.modal_basis import MODE_RMS_M
 
 
-@pytest.mark.parametrize("model", ["fast", "diffractive"])
+@pytest.mark.parametrize("model", ["convolutional", "fast", "diffractive"])
 def test_every_controlled_kl_mode_is_reconstructed_within_5_percent(make_system, model):
     s = make_system("nominal", "wfs.noise=false", f"wfs.model={model}")
+    if model == "convolutional":
+        s.wfs.reset()  # the calibration's transfer functions (the system's reset followed frame 0's turbulence)
     cal = s.calibration
     assert cal.n_controlled == 209 and cal.modal_basis.shape == (241, 240)
     amp = 5.0  # nm rms: the linear regime (edge-dominated high-order modes saturate from ~10 nm)
@@ -47,9 +49,11 @@ def test_kl_modes_are_orthonormal_piston_free_and_sorted(make_system):
         assert np.sum(coef**2) > 0.95
 
 
-@pytest.mark.parametrize("model", ["fast", "diffractive"])
+@pytest.mark.parametrize("model", ["convolutional", "fast", "diffractive"])
 def test_positive_x_gradient_gives_positive_x_slopes(make_system, model):
     s = make_system("tiny", "wfs.noise=false", f"wfs.model={model}")
+    if model == "convolutional":
+        s.wfs.reset()
     xx, yy = s.pupil.coords
     for grad, axis in ((xx, 0), (yy, 1)):
         opd = 0.2 * s.wfs.modulation_rad * grad * s.pupil.mask  # a fifth of the modulation radius
@@ -61,7 +65,7 @@ def test_positive_x_gradient_gives_positive_x_slopes(make_system, model):
 
 def test_geometric_pyramid_saturates_beyond_the_modulation(make_system):
     """Tilt well inside the modulation radius: linear; beyond it every signal is +-1."""
-    s = make_system("tiny", "wfs.noise=false")
+    s = make_system("tiny", "wfs.noise=false", "wfs.model=fast")
     xx, _ = s.pupil.coords
     R = s.wfs.modulation_rad  # [rad]
     signal = []
