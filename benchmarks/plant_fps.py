@@ -22,7 +22,8 @@ from po4ao.plant.sim.system import AOSystem  # noqa: E402
 
 
 def measure(scenario: str, model: str, frames: int, decimation: int) -> tuple[float, float]:
-    cfg = config.load(scenario, [f"wfs.model={model}", f"science.decimation={decimation}"])
+    # No optical-gain probes: they are not the loop (a probe costs ~2 x n_controlled measurements).
+    cfg = config.load(scenario, [f"wfs.model={model}", f"science.decimation={decimation}", "plant.optical_gain_every=0"])
     t0 = time.perf_counter()
     loop = SystemStepper(AOSystem(cfg), frames=frames)
     init_s = time.perf_counter() - t0

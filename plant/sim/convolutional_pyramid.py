@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 import scipy.fft
 
@@ -98,7 +99,7 @@ class ConvolutionalPyramid(_PyramidBase):
         m = pupil.mask
         self._mx = m[:, :-1] & m[:, 1:]  # differences between neighbours both in the pupil
         self._my = m[:-1, :] & m[1:, :]
-        self._mask32 = m.astype(np.float32)
+        self._rows, self._cols = (a.astype(np.int64) for a in np.nonzero(self.valid))
         fr = np.fft.fftfreq(M)
         self._dx = (np.exp(2j * np.pi * fr[: M // 2 + 1]) - 1)[None, :]  # forward difference, rfft layout
         self._dy = (np.exp(2j * np.pi * fr) - 1)[:, None]
@@ -176,20 +177,44 @@ class ConvolutionalPyramid(_PyramidBase):
     # -- measurement ----------------------------------------------------------------------------
     def signals(self, opd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Normalised signals (sx, sy) of each valid subaperture for an optical path map [m], in [-1, 1]."""
-        n = self.pupil.n_px
-        ph = np.asarray(opd, dtype=float) * self._k
         g = self._grad
-        g[0, :n, : n - 1] = np.where(self._mx, ph[:, 1:] - ph[:, :-1], 0.0)
-        g[1, : n - 1, :n] = np.where(self._my, ph[1:, :] - ph[:-1, :], 0.0)
+        _differences(np.ascontiguousarray(opd, dtype=np.float64), self._k, self._mx, self._my, g)
         spec = scipy.fft.rfft2(g, workers=1)
         spec *= self._h
-        s = scipy.fft.irfft2(spec, s=(self.M, self.M), workers=1)[:, :n, :n]
-        binned = _block_sum(s * self._mask32, self.p) * self._inv_count
-        sx, sy = np.clip(binned[:, self.valid], -1.0, 1.0)
-        return sx, sy
+        s = scipy.fft.irfft2(spec, s=(self.M, self.M), workers=1)
+        out = np.empty((2, self.n_valid))
+        _bin_clip(s, self.pupil.mask, self.p, self._inv_count, self._rows, self._cols, out)
+        return out[0], out[1]
 
     def quadrants(self, opd: np.ndarray) -> np.ndarray:
         """Light in the four pupil images per valid subaperture (fractions of the flux), (4, n_valid)."""
         sx, sy = self.signals(opd)
         f = self._quarter_flux
         return np.stack([f * (1 - sx) * (1 - sy), f * (1 + sx) * (1 - sy), f * (1 - sx) * (1 + sy), f * (1 + sx) * (1 + sy)])
+
+
+@numba.njit(cache=True, nogil=True)
+def _differences(opd, k, mx, my, g):  # pragma: no cover - compiled
+    """g[0] = x-differences, g[1] = y-differences of the phase k opd between neighbours both in the pupil
+    (0 elsewhere), in the top-left n x n corner of the padded grids."""
+    n = opd.shape[0]
+    for i in range(n):
+        for j in range(n):
+            g[0, i, j] = k * (opd[i, j + 1] - opd[i, j]) if j < n - 1 and mx[i, j] else 0.0
+            g[1, i, j] = k * (opd[i + 1, j] - opd[i, j]) if i < n - 1 and my[i, j] else 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _bin_clip(s, mask, p, inv_count, rows, cols, out):  # pragma: no cover - compiled
+    """Mean of each valid subaperture's illuminated samples of the filtered signals s (2, M, M),
+    clipped to [-1, 1]: out (2, n_valid)."""
+    for v in range(rows.size):
+        r, c = rows[v], cols[v]
+        for a in range(2):
+            acc = 0.0
+            for i in range(r * p, r * p + p):
+                for j in range(c * p, c * p + p):
+                    if mask[i, j]:
+                        acc += s[a, i, j]
+            x = acc * inv_count[r, c]
+            out[a, v] = min(max(x, -1.0), 1.0)
