@@ -23,7 +23,7 @@ import numpy as np
 from po4ao.common.service.counting import Counters, Rejections, rejections
 from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.frame_codec import CmdWriter, FrameReader
-from po4ao.common.transport.messages import MessageError, Obs
+from po4ao.common.transport.messages import MessageError, Obs, OpticalGains, decode
 
 log = logging.getLogger("po4ao.actor")
 
@@ -59,6 +59,9 @@ class ActorCounters(Counters):
     learner_wait_timeouts: int = 0
     """... and the waits that ran out (po4ao.sync_timeout_s) or found no learner alive: the loop went on with the policy it had [-]."""
     rejected_obs: Rejections = rejections("Obs", log)
+    optical_gains_taken: int = 0
+    """OpticalGains measurements handed to the runner (the linear controllers' compensation) [-]."""
+    rejected_optical_gains: Rejections = rejections("OpticalGains", log)
 
 
 class ObsGate:
@@ -89,6 +92,24 @@ class ObsGate:
     def wait_for_plant(self, timeout_s: float) -> bool:
         """Wait up to `timeout_s` [s] for a plant session token."""
         return self._token.wait(timeout_s)
+
+    def accept_optical_gains(self, payload: bytes, n_controlled: int) -> OpticalGains | None:
+        """The OpticalGains in `payload` if it comes from a plant session of the loop with one gain per
+        controlled mode, else None (counted)."""
+        try:
+            msg = decode(payload, OpticalGains, loop=self.keys.loop_name)
+            if msg.gains.shape != (n_controlled,):
+                raise MessageError(f"OpticalGains.gains: shape {msg.gains.shape}, not ({n_controlled},) (the controlled modes)",
+                                   reason="shape")
+        except MessageError as exc:
+            self.c.rejected_optical_gains.add(exc.reason, str(exc))
+            return None
+        if msg.session not in self.plant_zids:
+            self.c.rejected_optical_gains.add("publisher", f"OpticalGains from session {msg.session!r}, which holds no plant "
+                                                           f"token of loop {self.keys.loop_name}")
+            return None
+        self.c.optical_gains_taken += 1
+        return msg
 
     def accept(self, payload: bytes) -> Obs | None:
         """The Obs in `payload` if it is to be answered (valid until the next call), else None (counted)."""

@@ -3,9 +3,11 @@ the running loop's telemetry (Gendron & Lena 1994; the math: `po4ao.common.contr
 
 Per frame, with M the first n_controlled columns of the plant's KL basis and M^+ its pseudo-inverse:
 
-    c_t = M^+ o_t,    v_t = clip(leak v_(t-1) - M (g * c_t), +-1)
+    c_t = diag(1 / g_opt) M^+ o_t,    v_t = clip(leak v_(t-1) - M (g * c_t), +-1)
 
-(v_(t-1) = Obs.applied_command, as the integrator), so the command stays in the controlled span.
+(v_(t-1) = Obs.applied_command, as the integrator), so the command stays in the controlled span;
+g_opt are the sensor's optical gains the plant measured (`po4ao.common.control.optical_gains`; ones
+until the first, or with control.optical_gain_compensation off).
 Phases: 'tuning', at control.gain on every mode for `modal_gains.tuning_episodes` episodes while the
 c_t are recorded; then 'modal-gains' with the tuned gains g. With `retune_episodes` > 0 the gains
 are tuned again every that many episodes, from the newest `tuning_episodes` episodes of c_t taken
@@ -22,6 +24,7 @@ import numpy as np
 from po4ao.common import config as config_mod
 from po4ao.common.control import modal_gains as mg
 from po4ao.common.control.integrator import leaky_command
+from po4ao.common.control.optical_gains import OpticalGainCompensation
 from po4ao.common.service.affinity import background_thread
 from po4ao.common.transport.messages import FLAG_INTEGRATOR, Obs
 
@@ -88,6 +91,9 @@ class ModalGainsRunner(NoLearning):
         """Why the last one failed ('' before)."""
         self._c = np.empty(m)
         self._gc = np.empty(m)
+        self.optical_gains = OpticalGainCompensation(m, cfg.control.optical_gain_compensation)
+        """The measured optical gains the modal measurements are divided by (control.optical_gain_compensation)."""
+        self._frame = -1  # the newest Obs frame
 
     @property
     def phase(self) -> str:
@@ -107,12 +113,14 @@ class ModalGainsRunner(NoLearning):
     @property
     def counters(self) -> dict[str, int]:
         return {**self.dm.counts(), "modal_tunings": self.tunings, "modal_tuning_frames": self._tuning_frames,
-                "modal_tuning_us": self._tuning_us, "modal_tuning_errors": self.tuning_errors}
+                "modal_tuning_us": self._tuning_us, "modal_tuning_errors": self.tuning_errors,
+                "optical_gain_updates": self.optical_gains.updates}
 
     def _record(self, o: np.ndarray) -> np.ndarray:
-        """c_t = M^+ o_t (into a scratch array), kept while recording, the newest `_capacity` frames
-        in a ring [coefficient units]."""
+        """c_t = diag(1 / g) M^+ o_t (into a scratch array; g: the optical gains in force), kept while
+        recording, the newest `_capacity` frames in a ring [coefficient units]."""
         np.matmul(self._pinv, o, out=self._c)
+        self._c *= self.optical_gains.scale
         if self._recording:
             self._rec[self._n % self._capacity] = self._c
             self._n += 1
@@ -127,6 +135,7 @@ class ModalGainsRunner(NoLearning):
 
     def step(self, obs: Obs) -> np.ndarray:
         self.dm.arrive(obs)
+        self._frame = obs.frame
         c = self._record(obs.obs.astype(np.float64))
         np.multiply(self.gains, c, out=self._gc)
         v = leaky_command(obs.applied_command.astype(np.float64), -(self._M @ self._gc), self.leak)
@@ -140,11 +149,13 @@ class ModalGainsRunner(NoLearning):
 
     def observe(self, obs: Obs) -> None:
         self.dm.arrive(obs)
+        self._frame = obs.frame
         self._record(obs.obs.astype(np.float64))  # the DM held: still a frame of the loop's time series
 
     def _boundary(self) -> None:
         """An episode closed: put a finished tuning's gains in, or start a due tuning; then choose
         whether the next episode is recorded (the newest tuning_episodes episodes before a tuning)."""
+        self.optical_gains.at_boundary(self._frame)
         if self._pending is not None:
             self._swap_in(self._pending)  # restarts the count: _since = 0
         else:

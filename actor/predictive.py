@@ -2,7 +2,8 @@
 
 Per frame, in the controlled KL modes (M: the first n_controlled columns of the plant's modal basis):
 
-    c_t = M^+ o_t,  u_(t-1) = M^+ v_(t-1)                  (v_(t-1): Obs.applied_command, as taken)
+    c_t = diag(1 / g_opt) M^+ o_t,  u_(t-1) = M^+ v_(t-1)  (v_(t-1): Obs.applied_command, as taken;
+                                                           g_opt: the plant's measured optical gains)
     y_t = c_t - u_(t-d)                                    (pseudo-open loop, `po4ao.common.control.predictor`)
     v_t = clip(leak v_(t-1) - g_p M (y_hat_(t+d) + u_(t-1)))
 
@@ -35,6 +36,7 @@ import numpy as np
 
 from po4ao.common import config as config_mod
 from po4ao.common.control.integrator import integrator_step, leaky_command
+from po4ao.common.control.optical_gains import OpticalGainCompensation
 from po4ao.common.control.predictor import LagVector, LinearPredictor, PseudoOpenLoop, fit_predictor
 from po4ao.common.service.affinity import background_thread
 from po4ao.common.transport.messages import FLAG_INTEGRATOR, FLAG_POLICY, Obs
@@ -99,6 +101,9 @@ class PredictiveRunner(NoLearning):
         self._partial: np.ndarray | None = None
         self._partial_for = -1  # the frame `_partial` was prepared for
         self._u_prev = np.zeros(m)
+        self.optical_gains = OpticalGainCompensation(m, cfg.control.optical_gain_compensation)
+        """The measured optical gains the modal measurements are divided by (control.optical_gain_compensation)."""
+        self._frame = -1  # the newest Obs frame
 
     # -- state ---------------------------------------------------------------------------------------
     @property
@@ -117,7 +122,8 @@ class PredictiveRunner(NoLearning):
 
     @property
     def counters(self) -> dict[str, int]:
-        return {**self.dm.counts(), "fits": self.fits, "fit_frames": self.fit_frames, "fit_failures": self.fit_failures}
+        return {**self.dm.counts(), "fits": self.fits, "fit_frames": self.fit_frames, "fit_failures": self.fit_failures,
+                "optical_gain_updates": self.optical_gains.updates}
 
     @property
     def fitting(self) -> bool:
@@ -134,14 +140,14 @@ class PredictiveRunner(NoLearning):
     def _follow(self, obs: Obs) -> None:
         """Obs t into the DM's record and the POL ring: u_(t-1) as taken, then y_t."""
         missed = self.dm.arrive(obs)
-        t = obs.frame
+        t = self._frame = obs.frame
         if missed < 0:
             self.pol.reset()  # a new plant session: its frame numbers are new
         np.matmul(self.Mp, obs.applied_command.astype(np.float64), out=self._u_prev)
         if obs.applied_source != "none":
             clean = missed == 0 and self.dm.flag in (FLAG_POLICY, FLAG_INTEGRATOR) and not self._guarded
             self.pol.command(t - 1, self._u_prev, clean)
-        y = self.pol.residual(t, self.Mp @ obs.obs.astype(np.float64))
+        y = self.pol.residual(t, self.optical_gains.scale * (self.Mp @ obs.obs.astype(np.float64)))
         self.lags.push(t, y)
 
     def step(self, obs: Obs) -> np.ndarray:
@@ -211,6 +217,7 @@ class PredictiveRunner(NoLearning):
         self._guarded, self._over = False, 0
         self._obs_power = self._step_power = 0.0
         self.episode += 1
+        self.optical_gains.at_boundary(self._frame)
         if self._ready is not None:
             self.predictor, self._version = self._ready
             self._ready, self._partial_for = None, -1

@@ -154,6 +154,7 @@ class ActorService:
         first: Runner = self._make_runner(self.cfg, mask, basis, n_controlled)
         build = functools.partial(self._build_runner, mask=mask, basis=basis, n_controlled=n_controlled)
         self.runner = SwitchingRunner(first, self.opts.controller, build, self.cfg, learning=self.learning)
+        self.n_controlled = n_controlled
         self.gate = ObsGate(self.keys, self.n_act, self.counters, log)
         self.commands = CommandOut(self.keys, self.bus.zid, self.n_act, self.counters)
         log.info("actor ready: loop %r, controller %s, %d actuators, %d controlled modes, %.0f Hz, delay %d frames",
@@ -206,6 +207,8 @@ class ActorService:
             log.error("no plant session token (%s) after %.0f s: every Obs will be refused ('publisher'); "
                       "is the plant older than this actor?", k.alive_any("plant"), WAIT_PLANT_TOKEN_S)
         obs_sub = bus.subscribe(k.obs, kind="latest", size=4)
+        # The plant's optical-gain probes (a few a minute): the newest few are enough.
+        self._gains_sub = bus.subscribe(k.optical_gains, kind="latest", size=4)
         cmd_pub = bus.publisher(k.cmd, kind="latest")
         bus.liveliness_token(k.alive_token("actor", bus.zid))  # names this session: the plant applies only its commands
         return obs_sub, cmd_pub
@@ -232,6 +235,7 @@ class ActorService:
         lockstep_training = self.learning and self.cfg.po4ao.cycles_per_episode > 0
         guard_events, in_loop, overwritten = runner.guard_events, runner.policy_version, obs_sub.dropped
         switches = runner.switches
+        gains_sub = self._gains_sub
         spin, spin_from, spin_until = self.spin_wait, 0, 0
         spin_lead_ns = min(SPIN_LEAD_NS, int(SPIN_LEAD_MAX_FRACTION * period_ns))
         gc.collect()
@@ -290,6 +294,8 @@ class ActorService:
             if runner.policy_version != in_loop:  # a new policy took over at this boundary
                 in_loop = runner.policy_version
                 c.policy_swaps += 1
+            if len(gains_sub):
+                self._take_optical_gains(gains_sub)
             shipped = self._ship_finished()
             if rr_on and (shipped or rr.full):
                 rr.flush()
@@ -300,6 +306,13 @@ class ActorService:
             self._linger(obs_sub)
         runner.finish()  # the open episode, its last row missing: no Obs will finalise it
         self._ship_finished()
+
+    def _take_optical_gains(self, sub) -> None:
+        """The plant's optical-gain measurements that came, for the runners that compensate for them."""
+        while (sample := sub.try_recv()) is not None:
+            msg = self.gate.accept_optical_gains(sample.payload, self.n_controlled)
+            if msg is not None:
+                self.runner.offer_optical_gains(msg.frame, np.array(msg.gains, dtype=np.float64))
 
     def _await_training(self, obs, episode: int) -> None:
         """Lockstep training: before Obs t is answered, take weights in until the runner has a policy

@@ -35,6 +35,7 @@ from typing import Any, Callable
 import numpy as np
 
 from po4ao.common.config import Config
+from po4ao.common.control.optical_gains import OpticalGainCompensation
 from po4ao.common.service.affinity import background_thread
 from po4ao.common.transport.control_link import ControlRefused
 from po4ao.common.transport.messages import ControlRequest, Obs, ReplayChunk
@@ -74,6 +75,7 @@ class SwitchingRunner:
     def __init__(self, runner: Runner, controller: str, build: Callable[[str], Runner], cfg: Config, *,
                  learning: bool, background: bool = True):
         self._runners: dict[str, Runner] = {controller: runner}
+        self._optical_gains: tuple[int, np.ndarray] | None = None  # the newest OpticalGains (frame, gains)
         self._active = runner
         self.in_loop = controller
         """The controller in the loop (its runner answers the next frame)."""
@@ -179,6 +181,15 @@ class SwitchingRunner:
 
     def park(self, obs: Obs) -> None:
         self._active.park(obs)
+
+    def offer_optical_gains(self, frame: int, gains: np.ndarray) -> None:
+        """The plant's newest optical-gain measurement, for every runner that compensates for them (and
+        for those built later)."""
+        with self._lock:
+            self._optical_gains = (frame, gains)
+            runners = tuple(self._runners.values())
+        for r in runners:
+            _offer_optical_gains(r, frame, gains)
 
     def configure(self, gain: float, leak: float, hold: bool) -> None:
         for r in self.runners():
@@ -292,6 +303,8 @@ class SwitchingRunner:
             return
         with self._lock:
             self._building.discard(name)
+            if self._optical_gains is not None:
+                _offer_optical_gains(runner, *self._optical_gains)
             self._runners[name] = runner
             self._due = True
 
@@ -319,6 +332,13 @@ class SwitchingRunner:
                 "po4ao_version": int(p.policy_version) if p is not None else 0,
                 "waiting_version": int(p.waiting_version) if p is not None else 0,
                 "switches": self.switches, "build_error": self.build_error}
+
+
+def _offer_optical_gains(runner: Runner, frame: int, gains: np.ndarray) -> None:
+    """To a runner that compensates its measurements for the optical gains (the linear baselines)."""
+    compensation = getattr(runner, "optical_gains", None)
+    if isinstance(compensation, OpticalGainCompensation):
+        compensation.offer(frame, gains)
 
 
 def _number(value: Any, what: str) -> float:

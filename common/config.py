@@ -171,6 +171,8 @@ class ControlConfig:
     """Integrator gain g in v_t = leak * v_(t-1) - g * o_t [-]."""
     leak: float = 0.99
     """Integrator leak alpha [-]."""
+    optical_gain_compensation: bool = True
+    """The modal-gain and predictive controllers divide each mode's measurement by the sensor's optical gain the plant last measured (OpticalGains, plant.optical_gain_every), from the first episode boundary 100 frames after its probe [-]."""
 
 
 @dataclass
@@ -256,7 +258,7 @@ class PlantConfig:
     inject_drop_burst: int = 1
     """Fault injection: the longest burst of discarded commands; each burst is 1 .. this many frames [frames]."""
     optical_gain_every: int = 1000
-    """Measure the sensor's optical gains (noise-free push-pull of every controlled mode around the loop's residual; the loop's frames are unchanged) every this many frames of the statistics window, lockstep and standalone runs only: a probe takes ~0.1 s on PAPYRUS's convolutional model (0: never) [frames]."""
+    """Measure the sensor's optical gains (noise-free push-pull of every controlled mode around the loop's residual; the loop's frames are unchanged) every this many frames, in step with the statistics window, lockstep and standalone runs only: a probe takes ~0.1 s on PAPYRUS's convolutional model. Published as OpticalGains for the linear controllers' compensation; the summary has the window's median (0: never) [frames]."""
     # -- plant backend (OOPAO plant) --
     backend: str = "native"
     """The optical model: 'native' (the plant's own simulation) or 'oopao' (OOPAO's, pip install po4ao[oopao])."""
@@ -430,7 +432,8 @@ class Config:
         return self
 
 
-FORMER_DEFAULTS: dict[str, Any] = {"po4ao.policy_ema": 0.0}
+FORMER_DEFAULTS: dict[str, Any] = {"po4ao.policy_ema": 0.0, "plant.optical_gain_every": 0,
+                                   "control.optical_gain_compensation": False}
 """{dotted key: the value a run written before the key existed ran with}, for the keys whose default
 changed after they were added (an option made the default once the bench kept it): a config file
 without such a key is read as that value by `po4ao bench`'s resume, not as today's default."""

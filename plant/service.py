@@ -42,7 +42,9 @@ from po4ao.common.service.affinity import lower_this_thread, try_realtime_priori
 from po4ao.common.transport.control_link import ControlServer
 from po4ao.common.transport.frame_codec import FrameReader, ObsWriter
 from po4ao.common.transport.keys import Keys
-from po4ao.common.transport.messages import Calibration, Cmd, ControlRequest, MessageError, Science, Status, encode
+from po4ao.common.transport.messages import (
+    OPTICAL_GAIN_RANGE, Calibration, Cmd, ControlRequest, MessageError, OpticalGains, Science, Status, encode,
+)
 from po4ao.common.rerun_log import ColumnBuffer, Recorder
 from po4ao.common.service.counting import merged
 from po4ao.common.telemetry import TelemetryWriter
@@ -122,7 +124,8 @@ class PlantService:
         self._actor_gone: dict[str, int] = {}
         """Sessions whose actor token went, and when [clock ns]: a Cmd that arrived before (an actor that
         answered its last frame and exited while the plant measured the next) is still its actor's."""
-        self._seq = {"obs": 0, "status": 0, "science": 0}
+        self._seq = {"obs": 0, "status": 0, "science": 0, "optical_gains": 0}
+        self._gains_sent = 0  # the stepper's optical-gain probes published so far
         self._last_status = -float("inf")
         self.rerun = recorder or Recorder("plant", None)
         self._rr = ColumnBuffer(RERUN_COLUMNS, RERUN_FLUSH)
@@ -170,6 +173,7 @@ class PlantService:
         # from the loop thread: dropped rather than waited for when a viewer's link is slow
         self._status_pub = bus.publisher(k.status("plant"), kind="lossy")
         self._science_pub = bus.publisher(k.science, kind="lossy")
+        self._optical_gains_pub = bus.publisher(k.optical_gains, kind="lossy")
         self._cmd_sub = bus.subscribe(k.cmd, kind="latest", size=64)
         self._obs_writer = ObsWriter(loop=k.loop_name, session=bus.zid, n_act=self.n_act)
         self._cmd_reader = FrameReader(Cmd, loop=k.loop_name, n_act=self.n_act)
@@ -313,6 +317,20 @@ class PlantService:
         else:
             source = "actor" if held.ticks == 0 else "held"
             self.stepper.advance(command, policy_version=held.version, source=source, answered=held.frame, injected=injected)
+        if len(self.stepper.optical_gains) != self._gains_sent:
+            self._publish_optical_gains()
+
+    def _publish_optical_gains(self) -> None:
+        """The stepper's new optical-gain probes, for the linear controllers' compensation (OpticalGains)."""
+        probes = self.stepper.optical_gains
+        if len(probes) < self._gains_sent:  # the stepper was reset
+            self._gains_sent = 0
+        for frame, gains in probes[self._gains_sent:]:
+            self._optical_gains_pub.put(encode(OpticalGains(
+                loop=self.keys.loop_name, session=self.bus.zid, seq=self._seq["optical_gains"], frame=int(frame),
+                gains=np.clip(gains, *OPTICAL_GAIN_RANGE).astype(np.float32))))
+            self._seq["optical_gains"] += 1
+        self._gains_sent = len(probes)
 
     def _operator_frame(self, frame: int, cmd: Cmd | None, latency_ns: int | None) -> np.ndarray:
         """Frame `frame` in operator safe mode: the internal integrator's, the actor's `cmd` (timed) not applied."""

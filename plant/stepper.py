@@ -54,7 +54,8 @@ class SystemStepper:
         """The internal (RTC) integrator: standalone controller and safe mode."""
         self.telemetry = telemetry
         self.optical_gain_every = cfg.plant.optical_gain_every if optical_gain_every is None else optical_gain_every
-        """Probe the sensor's optical gains every this many frames of the statistics window (0: never) [frames]."""
+        """Probe the sensor's optical gains every this many frames (0: never) [frames]; the summary takes
+        the probes of the statistics window."""
         self.optical_gains: list[tuple[int, np.ndarray]] = []
         """(frame, optical gain of every controlled mode) of each probe so far."""
         # Per-frame figures are kept as arrays only for a run of known length; the summary comes from
@@ -190,7 +191,7 @@ class SystemStepper:
         system still holds that frame's residual: before `step`, or before `step_ahead` moves it on)."""
         t = self.n_recorded - (1 if recorded else 0)  # the current frame's number
         every = self.optical_gain_every
-        if every > 0 and t >= self.stats_from and (t - self.stats_from) % every == 0:
+        if every > 0 and t > 0 and (t - self.stats_from) % every == 0:
             self.optical_gains.append((t, optical_gains(self.system, self.system.last_residual)))
 
     def _frame_products(self, f: Frame) -> tuple | None:
@@ -274,9 +275,10 @@ class SystemStepper:
             "leak": s.cfg.control.leak,
             "seed": s.cfg.plant.seed,
         }
-        if self.optical_gains:
-            g = np.array([gains for _, gains in self.optical_gains])
-            out["optical_gain_probes"] = len(self.optical_gains)
+        in_window = [gains for t, gains in self.optical_gains if t >= self.stats_from]
+        if in_window:
+            g = np.array(in_window)
+            out["optical_gain_probes"] = len(in_window)
             out["optical_gain"] = np.median(g, axis=0).round(4).tolist()
             out["optical_gain_median"] = {k: round(v, 4) for k, v in group_medians(np.median(g, axis=0)).items()}
         return out

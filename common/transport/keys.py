@@ -55,7 +55,7 @@ class Keys:
     """The key expressions of one loop."""
 
     __slots__ = ("loop_name", "root", "obs", "cmd", "replay", "policy", "policy_latest", "calibration",
-                 "science", "alive_all", "console_any", "everything")
+                 "science", "optical_gains", "alive_all", "console_any", "everything")
 
     def __init__(self, loop: str) -> None:
         self.loop_name = check_loop(loop)
@@ -74,6 +74,8 @@ class Keys:
         """Plant's queryable: Calibration."""
         self.science = f"{r}/plant/science"
         """Plant -> anyone: decimated Science frames."""
+        self.optical_gains = f"{r}/plant/optical_gains"
+        """Plant -> the controllers: OpticalGains, one per probe of the sensor's optical gains."""
         self.alive_all = f"{r}/alive/*"
         """Every service's liveliness token."""
         self.console_any = f"{r}/alive/console/**"

@@ -317,6 +317,30 @@ class Science(Message):
             _shape("Science.command", v["command"], (n_act,))
 
 
+OPTICAL_GAIN_RANGE = (0.05, 5.0)
+"""Optical gains an OpticalGains message may carry (a sensor's response over its calibration) [-]:
+the linear controllers divide their measurements by them, so a value near 0 must never arrive."""
+
+
+@dataclass(kw_only=True, eq=False)
+class OpticalGains(Message):
+    """Plant -> controllers, every plant.optical_gain_every frames: the sensor's measured optical gains."""
+
+    frame: int = wire(Int(lo=0))
+    """Plant frame whose residual the gains were measured around [frames]."""
+    gains: np.ndarray = wire(Array("<f4", "n_controlled"))
+    """Optical gain of each controlled KL mode, in the calibration's order: its push-pull response around
+    the loop's residual over its calibration's, float32 (n_controlled,), each in OPTICAL_GAIN_RANGE [-]."""
+
+    @classmethod
+    def check(cls, v: dict, n_act: int | None) -> None:
+        g = v["gains"]
+        lo, hi = OPTICAL_GAIN_RANGE
+        if g.size == 0 or g.min() < lo or g.max() > hi:
+            raise MessageError(f"OpticalGains.gains: {g.size} values in [{g.min() if g.size else 0:.3g}, "
+                               f"{g.max() if g.size else 0:.3g}], not 1 or more in [{lo}, {hi}]", reason="field")
+
+
 @dataclass(kw_only=True, eq=False)
 class ControlRequest(Message):
     """Console -> a service's `<service>/control` queryable (the query's payload)."""
@@ -370,8 +394,8 @@ class ControlReply(Message):
                 raise MessageError(f"ControlReply.state[{k!r}]: {type_name(x)} is not a str, int, float or bool", reason="type")
 
 
-MESSAGES = (Obs, Cmd, ReplayChunk, PolicyWeights, ReplayHead, PolicyHeld, Status, Calibration, Science, ControlRequest,
-            ControlReply)
+MESSAGES = (Obs, Cmd, ReplayChunk, PolicyWeights, ReplayHead, PolicyHeld, Status, Calibration, Science, OpticalGains,
+            ControlRequest, ControlReply)
 """Every message class, in the order of docs/protocol.md."""
 
 

@@ -30,7 +30,7 @@ from po4ao.common.config import BusConfig
 from po4ao.common.transport.fakebus import FakeBus, FakeNetwork
 from po4ao.common.transport.keys import Keys
 from po4ao.common import telemetry as telemetry_mod
-from po4ao.common.transport.messages import APPLIED_SOURCES, Cmd, Obs, Status, decode, encode
+from po4ao.common.transport.messages import APPLIED_SOURCES, Cmd, Obs, OpticalGains, Status, decode, encode
 from po4ao.plant.injection import DropInjector
 from po4ao.plant.options import PlantOptions
 from po4ao.plant.service import PlantService
@@ -567,3 +567,21 @@ def test_lockstep_training_waits_for_an_actor_that_waits_for_its_learner(make_sy
     assert (s["cmd_frames"], s["safe_mode_frames"], s["stale_cmds"]) == (15, 5, 0)
     waited = r.clock.perf_counter() - r.t0 - 14 * ON_TIME - 20.0  # frame 15 on: the token's going, then a period a frame
     assert 4 * PERIOD <= waited <= 0.25 + 5 * PERIOD + 1e-9
+
+
+def test_lockstep_publishes_each_optical_gain_probe(lockstep):
+    """Every probe of the stepper goes out once as an OpticalGains from the plant's session, with its frame and gains."""
+    r = Run(lockstep, 60, "o" * 60)
+    r.stepper.optical_gain_every = 20
+    tap = FakeBus(r.net, role="client", cfg=BusConfig(loop=LOOP)).subscribe(Keys(LOOP).optical_gains, kind="fifo")
+    r.run()
+    got = []
+    while (s := tap.try_recv()) is not None:
+        got.append(decode(s.payload, OpticalGains, loop=LOOP))
+    probes = r.stepper.optical_gains
+    assert [t for t, _ in probes] == [10, 30, 50]  # stats_from = 30: every 20 frames in step with it
+    assert [g.frame for g in got] == [10, 30, 50] and [g.seq for g in got] == [0, 1, 2]
+    assert all(g.session == r.bus.zid for g in got)
+    for g, (_, gains) in zip(got, probes):
+        np.testing.assert_allclose(g.gains, gains, rtol=1e-6)
+        assert g.gains.shape == (lockstep.calibration.n_controlled,) and np.all((g.gains > 0.5) & (g.gains < 1.2))
