@@ -276,11 +276,10 @@ class SystemStepper:
             "seed": s.cfg.plant.seed,
         }
         in_window = [gains for t, gains in self.optical_gains if t >= self.stats_from]
-        if in_window:
-            g = np.array(in_window)
-            out["optical_gain_probes"] = len(in_window)
-            out["optical_gain"] = np.median(g, axis=0).round(4).tolist()
-            out["optical_gain_median"] = {k: round(v, 4) for k, v in group_medians(np.median(g, axis=0)).items()}
+        median = np.median(np.array(in_window), axis=0) if in_window else np.zeros(0)
+        out["optical_gain_probes"] = len(in_window)
+        out["optical_gain"] = median.round(4).tolist()
+        out["optical_gain_median"] = {k: round(v, 4) for k, v in group_medians(median).items()}
         return out
 
     def finish(self, extra: dict[str, Any] | None = None) -> dict[str, Any]:
