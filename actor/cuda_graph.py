@@ -26,7 +26,8 @@ eagerly, on any device (what the CPU tests run).
 from __future__ import annotations
 
 import contextlib
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch

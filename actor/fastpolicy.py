@@ -202,7 +202,7 @@ class FastPolicy:
             self.set_policy(policy)
 
     @classmethod
-    def from_policy(cls, policy: Policy, winograd: bool = False) -> "FastPolicy":
+    def from_policy(cls, policy: Policy, winograd: bool = False) -> FastPolicy:
         return cls(policy.arch, policy, winograd=winograd)
 
     # -- policy and history ------------------------------------------------------------------------

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from po4ao.common.service.counting import Counters, Rejections, rejections
-from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.frame_codec import CmdWriter, FrameReader
+from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.messages import MessageError, Obs, OpticalGains, decode
 
 log = logging.getLogger("po4ao.actor")

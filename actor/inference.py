@@ -11,8 +11,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from . import kernels
 from po4ao.common.service.cpu import native_bf16
+
+from . import kernels
 from .cuda_graph import cuda_device_name
 from .options import DEVICES, INFERENCE, PRECISIONS  # defined where --help is, without torch
 

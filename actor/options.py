@@ -52,7 +52,3 @@ class ActorOptions:
             raise ValueError(f"--spin-wait must be one of {SPIN_WAIT}")
         if self.wait_plant < 0 or self.wait_learner < 0:
             raise ValueError("--wait-plant and --wait-learner must be >= 0")
-        if self.controller == "po4ao":
-            from .inference import choose
-
-            choose(self.inference, self.precision, self.device)  # bf16 on a CPU without it: a ValueError

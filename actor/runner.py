@@ -24,7 +24,6 @@ from po4ao.common import config as config_mod
 from po4ao.common.control.integrator import integrator_step
 from po4ao.common.transport.messages import FLAG_INTEGRATOR, FLAG_MISSING, Obs, ReplayChunk
 
-from .options import CONTROLLERS
 from .rows import DMFollower
 
 
@@ -186,25 +185,4 @@ class IntegratorRunner(NoLearning):
         self.dm.leak = self.leak
 
 
-
-def make_runner(controller: str, cfg: config_mod.Config, mask: np.ndarray, modal_basis: np.ndarray,
-                n_controlled: int, path: Any = None) -> Runner:
-    """The runner for `--controller` (path: po4ao's inference path, po4ao.actor.inference.choose())."""
-    if controller == "integrator":
-        return IntegratorRunner(cfg, int(np.count_nonzero(mask)))
-    if controller == "po4ao":
-        from .episodes import EpisodeRunner  # torch: only for the learned controller
-
-        return EpisodeRunner(cfg, mask, modal_basis, n_controlled, path=path)
-    if controller == "modal-gains":
-        from .modal_gains import ModalGainsRunner
-
-        return ModalGainsRunner(cfg, mask, modal_basis, n_controlled)
-    if controller == "predictive":
-        from .predictive import PredictiveRunner
-
-        return PredictiveRunner(cfg, mask, modal_basis, n_controlled)
-    raise ValueError(f"unknown controller {controller!r}; expected one of {', '.join(CONTROLLERS)}")
-
-
-__all__ = ["IntegratorRunner", "Runner", "make_runner"]
+__all__ = ["IntegratorRunner", "NoLearning", "Runner"]

@@ -29,7 +29,8 @@ import logging
 import os
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -39,6 +40,7 @@ from po4ao.common.service.affinity import AffinityError, lower_this_thread
 from po4ao.common.service.counting import merged
 from po4ao.common.service.latency import LatencyRing
 from po4ao.common.service.options import Invocation, OptionError, ServiceCommand
+from po4ao.common.transport.bus_types import BusLike
 from po4ao.common.transport.calibration_link import fetch_calibration
 from po4ao.common.transport.control_link import ControlRefused, ControlServer
 from po4ao.common.transport.keys import Keys
@@ -46,11 +48,12 @@ from po4ao.common.transport.policy_link import PolicyClient
 from po4ao.common.transport.replay_link import ReplaySender
 from po4ao.common.transport.status_link import StatusPublisher
 
+from .build import make_runner
 from .frame_log import FrameLog
 from .frames import ActorCounters, CommandOut, ObsGate
 from .options import ActorOptions
 from .placement import LOOP_PRIORITY, place_actor
-from .runner import Runner, make_runner
+from .runner import Runner
 from .switching import SwitchingRunner
 
 log = logging.getLogger("po4ao.actor")
@@ -82,7 +85,7 @@ class ActorService:
     `make_runner(opts.controller, ...)` for the runner it starts with (tests); the controllers the
     operator switches to are built with `make_runner`."""
 
-    def __init__(self, cfg: config_mod.Config, bus: Any, keys: Keys, opts: ActorOptions, *,
+    def __init__(self, cfg: config_mod.Config, bus: BusLike, keys: Keys, opts: ActorOptions, *,
                  stop: threading.Event | None = None, runner_factory: Callable[..., Runner] | None = None,
                  placement: dict | None = None, recorder: Recorder | None = None):
         self.cfg, self.bus, self.keys, self.opts = cfg, bus, keys, opts
@@ -93,7 +96,10 @@ class ActorService:
         if self.learning and runner_factory is None:
             from .inference import choose  # torch: only for the learned controller
 
-            path = choose(opts.inference, opts.precision, opts.device)
+            try:
+                path = choose(opts.inference, opts.precision, opts.device)
+            except ValueError as exc:  # a path the host cannot serve (bf16 without native bf16, ...)
+                raise OptionError(str(exc)) from None
         self._path = path
         self._make_runner = runner_factory or functools.partial(make_runner, opts.controller, path=path)
         self.inference_path = "none"

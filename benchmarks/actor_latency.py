@@ -36,22 +36,19 @@ a markdown table; `--json` writes {"cpu", "date", "torch", "records": [...]}.
 
 from __future__ import annotations
 
-import os
-
-from machine import cpu_name, cpu_record, dm_size  # noqa: F401 - first: sets one BLAS/numba thread before numpy loads
-
 import argparse  # noqa: E402
 import datetime  # noqa: E402
 import json  # noqa: E402
+import os
 import platform  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from machine import cpu_name, cpu_record, dm_size  # noqa: F401 - first: sets one BLAS/numba thread before numpy loads
 
 from po4ao.actor import kernels  # noqa: E402
-from po4ao.common.service.cpu import native_bf16  # noqa: E402
 from po4ao.actor.controllers import PO4AOController  # noqa: E402
 from po4ao.actor.episodes import EpisodeRunner  # noqa: E402
 from po4ao.actor.inference import choose  # noqa: E402
@@ -60,6 +57,7 @@ from po4ao.common import config  # noqa: E402
 from po4ao.common.control.networks import Policy, make_arch, modal_projection, policy_tensors  # noqa: E402
 from po4ao.common.geometry import DMGeometry  # noqa: E402
 from po4ao.common.service.affinity import available_cpus  # noqa: E402
+from po4ao.common.service.cpu import native_bf16  # noqa: E402
 from po4ao.common.transport.messages import Obs  # noqa: E402
 
 EPISODE = 100

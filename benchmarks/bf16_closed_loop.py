@@ -31,10 +31,9 @@ import sys
 import time
 from pathlib import Path
 
-from machine import cpu_record
-
 import numpy as np
 import torch
+from machine import cpu_record
 
 from po4ao.actor.episodes import EpisodeRunner
 from po4ao.actor.inference import choose

@@ -31,12 +31,11 @@ from machine import cpu_record
 
 def _trainer(warmup: int, policy: int):
     import numpy as np
+    from machine import dm_size
 
     from po4ao.common import config
     from po4ao.common.geometry import DMGeometry
     from po4ao.learner.training import Trainer
-
-    from machine import dm_size
 
     n_valid, n_controlled = dm_size(17)
     rng = np.random.default_rng(0)

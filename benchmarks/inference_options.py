@@ -21,8 +21,6 @@ folder of your own (`pip install --target DIR openvino onnxruntime onnx`) and pa
 
 from __future__ import annotations
 
-from machine import cpu_record  # noqa: F401 - first: sets one BLAS/numba thread before numpy loads
-
 import argparse  # noqa: E402
 import datetime  # noqa: E402
 import importlib  # noqa: E402
@@ -32,20 +30,23 @@ import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
+from collections.abc import Callable  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
-from typing import Any, Callable  # noqa: E402
+from typing import Any
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
+from machine import cpu_record  # noqa: F401 - first: sets one BLAS/numba thread before numpy loads
 
 from po4ao.actor import kernels  # noqa: E402
 from po4ao.actor.compiled import CompiledPolicy  # noqa: E402
-from po4ao.common.service.cpu import native_bf16  # noqa: E402
 from po4ao.actor.fastpolicy import FastPolicy, PackedPolicy  # noqa: E402
 from po4ao.common.control.networks import Policy, make_arch, modal_projection  # noqa: E402
 from po4ao.common.geometry import DMGeometry  # noqa: E402
+from po4ao.common.service.cpu import native_bf16  # noqa: E402
+
 
 def optional(name: str) -> tuple[Any, str]:
     """(module, "") or (None, why not)."""

@@ -43,7 +43,6 @@ from pathlib import Path  # noqa: E402
 from machine import cpu_record, dm_size  # noqa: E402 - after the thread settings above (it sets only unset ones)
 
 
-
 def cpu_info() -> dict:
     return {**cpu_record(), "vcpus": os.cpu_count()}
 

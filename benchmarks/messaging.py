@@ -14,8 +14,6 @@ alone too. Prints a markdown table (p50 / p99 [us]); `--json PATH` writes the re
 
 from __future__ import annotations
 
-from machine import cpu_name  # noqa: F401 - first: one BLAS thread
-
 import argparse  # noqa: E402
 import datetime  # noqa: E402
 import json  # noqa: E402
@@ -26,6 +24,7 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from machine import cpu_name  # noqa: F401 - first: one BLAS thread
 
 from po4ao.common.config import BusConfig  # noqa: E402
 from po4ao.common.transport.bus import Bus, endpoint, free_port  # noqa: E402

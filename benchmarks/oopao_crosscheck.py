@@ -10,7 +10,7 @@ matrices' singular values, and (`--fps`) each model's frames per second.
    model: D = 1.52 m, 64-sample pupil, 16x16 pyramid, modulation 5 lambda/D on 16 points, 17x17 DM
    over 16 pitches, coupling 0.36, 209 KL modes, noise off, 2-frame delay, no leak, PAPYRUS's
    5-layer profile, L0 = 30 m), plus `wfs.model` or `plant.backend = "oopao"`, r0 and gain per point.
-2. Each model is built once per r0 by `po4ao.plant.service.build_system` (its own KL basis and
+2. Each model is built once per r0 by `po4ao.plant.backends.build_system` (its own KL basis and
    push-pull calibration); each (gain, seed) is a `run_standalone` closed loop on the plant's internal
    integrator, `--frames` frames from `reset(plant.seed)`, the residual taken over frames
    `--discard` .. `--frames`. Seeds are the same for every model, but each model draws its own phase
@@ -28,8 +28,6 @@ the records of several runs (e.g. native and OOPAO run in parallel) and prints t
 
 from __future__ import annotations
 
-from machine import cpu_name  # noqa: F401 - first: sets one BLAS/numba thread before numpy loads
-
 import argparse  # noqa: E402
 import datetime  # noqa: E402
 import json  # noqa: E402
@@ -43,12 +41,13 @@ from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
+from machine import cpu_name  # noqa: F401 - first: sets one BLAS/numba thread before numpy loads
 
 from po4ao.common import config as config_mod  # noqa: E402
 from po4ao.common.config import ARCSEC  # noqa: E402
 from po4ao.common.service.options import add_options, options_from_args  # noqa: E402
+from po4ao.plant.backends import build_system  # noqa: E402
 from po4ao.plant.optical_gains import optical_gains  # noqa: E402
-from po4ao.plant.service import build_system  # noqa: E402
 from po4ao.plant.stepper import SystemStepper, run_standalone  # noqa: E402
 
 log = logging.getLogger("oopao_crosscheck")
@@ -389,7 +388,7 @@ def main(argv: list[str] | None = None) -> int:
     unknown = set(opts.models.split(",")) - set(MODELS)
     if unknown:
         p.error(f"--models: unknown {sorted(unknown)}; choose from {', '.join(MODELS)}")
-    meta = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), "cpu": cpu_name(),
+    meta = {"date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"), "cpu": cpu_name(),
             "command": " ".join(sys.argv), "scenario": SCENARIO, "overrides": [*CROSSCHECK, *opts.overrides],
             "seeds": opts.seeds, "frames": opts.frames, "discard": opts.discard, "points": opts.points}
     rec = Records(opts.json, meta)

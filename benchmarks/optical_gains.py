@@ -14,8 +14,6 @@ Any model runs: the native 'convolutional', 'fast' and 'diffractive' pyramids an
 
 from __future__ import annotations
 
-from machine import cpu_name  # noqa: F401 - first: sets one BLAS/numba thread before numpy loads
-
 import argparse  # noqa: E402
 import datetime  # noqa: E402
 import json  # noqa: E402
@@ -24,10 +22,11 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from machine import cpu_name  # noqa: F401 - first: sets one BLAS/numba thread before numpy loads
 
 from po4ao.common import config  # noqa: E402
+from po4ao.plant.backends import build_system  # noqa: E402
 from po4ao.plant.optical_gains import MODE_GROUPS  # noqa: E402
-from po4ao.plant.service import build_system  # noqa: E402
 from po4ao.plant.stepper import run_standalone  # noqa: E402
 
 

@@ -8,17 +8,16 @@ closed loop (internal integrator, noise on) and prints a markdown table row per 
 
 from __future__ import annotations
 
+import argparse  # noqa: E402
+import datetime  # noqa: E402
 import os
+import time  # noqa: E402
 
 from machine import cpu_name  # noqa: F401 - first: sets one BLAS/numba thread before numpy loads
 
-import argparse  # noqa: E402
-import datetime  # noqa: E402
-import time  # noqa: E402
-
 from po4ao.common import config  # noqa: E402
-from po4ao.plant.stepper import SystemStepper  # noqa: E402
 from po4ao.plant.sim.system import AOSystem  # noqa: E402
+from po4ao.plant.stepper import SystemStepper  # noqa: E402
 
 
 def measure(scenario: str, model: str, frames: int, decimation: int) -> tuple[float, float]:

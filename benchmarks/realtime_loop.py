@@ -46,12 +46,12 @@ from pathlib import Path
 from machine import cpu_name, cpu_record
 from services import argv_for, config_toml, fifo_permitted, wait_for
 
-from po4ao.common import config
 from po4ao.actor.options import ActorOptions
+from po4ao.common import config
 from po4ao.compose.children import Children
+from po4ao.compose.launch import Watch, new_loop_name, plant_endpoint
 from po4ao.learner.options import LearnerOptions
 from po4ao.plant.options import PlantOptions
-from po4ao.compose.launch import Watch, new_loop_name, plant_endpoint
 
 
 def one_size(args, history: int, filters: int, out: Path, python: Path, spin_wait: str | None = None) -> dict:

@@ -33,9 +33,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from machine import cpu_record
-
 import numpy as np
+from machine import cpu_record
 
 HERE = Path(__file__).resolve().parent
 

@@ -31,12 +31,12 @@ from pathlib import Path
 
 from machine import cpu_name
 
+from po4ao.actor.options import ActorOptions  # noqa: E402
 from po4ao.common import config
 from po4ao.compose.children import Children
-from po4ao.actor.options import ActorOptions  # noqa: E402
+from po4ao.compose.launch import Watch, core_plan, new_loop_name, plant_endpoint, start_services
 from po4ao.learner.options import LearnerOptions  # noqa: E402
 from po4ao.plant.options import PlantOptions  # noqa: E402
-from po4ao.compose.launch import Watch, core_plan, new_loop_name, plant_endpoint, start_services
 
 
 def rss_kib(pid: int) -> int:

@@ -51,10 +51,9 @@ BUILD_EVERY_S = 0.2
 def child(args) -> dict:
     """One variant, in this process: returns its record."""
     sys.path.insert(0, str(Path(__file__).parent))
-    from machine import dm_size
-
     import numpy as np
     import torch
+    from machine import dm_size
 
     torch.set_num_threads(1)
     os.sched_setaffinity(0, {args.cpu})

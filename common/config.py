@@ -356,7 +356,7 @@ class Config:
     plant: PlantConfig = field(default_factory=PlantConfig)
     po4ao: PO4AOConfig = field(default_factory=PO4AOConfig)
 
-    def validate(self) -> "Config":
+    def validate(self) -> Config:
         """Raise ConfigError on inconsistent values; return self."""
         a, w, t = self.atmosphere, self.wfs, self.telescope
         n_layers = len(a.cn2_fractions)

@@ -90,7 +90,7 @@ class TelemetryWriter:
             self.flush()
             self._file.close()
 
-    def __enter__(self) -> "TelemetryWriter":
+    def __enter__(self) -> TelemetryWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -36,11 +36,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from po4ao.analysis.bench import BEST_GAIN, LINEAR_ROWS, ROWS, RunResult, load_run, write_bench
 from po4ao.common import config as config_mod
 from po4ao.common.service import cli
 from po4ao.common.service.options import add_options, options_from_args
-
-from po4ao.analysis.bench import BEST_GAIN, LINEAR_ROWS, ROWS, RunResult, load_run, write_bench
 
 from .children import STOP_TIMEOUT_S, ChildFailed
 from .run import DEFAULT_SCAN, INTEGRATOR, PO4AO, Experiment, Phase, RunOptions, phases, plan_frames

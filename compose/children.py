@@ -45,7 +45,7 @@ still failed its run."""
 class ChildFailed(RuntimeError):
     """A child exited when it should not have; the message names it, says how, and quotes its log."""
 
-    def __init__(self, child: "Child", when: str):
+    def __init__(self, child: Child, when: str):
         self.child = child
         super().__init__(f"{child.name} (pid {child.pid}) {describe_exit(child.poll())} {when}; "
                          f"last lines of {child.log}:\n{child.tail()}")
@@ -140,7 +140,7 @@ class Children:
             codes[c.name] = self.stop(c, timeout)
         return codes
 
-    def __enter__(self) -> "Children":
+    def __enter__(self) -> Children:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-
 SERVICES = {
     "plant": "the simulated AO plant",
     "actor": "PO4AO in the control loop",

@@ -8,16 +8,16 @@ import os
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
-
-from po4ao.common.transport.bus import Bus, endpoint, free_port
-from po4ao.common.config import BusConfig
-from po4ao.common.transport.keys import Keys
-from po4ao.common.transport.messages import MessageError, Status, decode
+from typing import Any
 
 from po4ao.actor.options import ActorOptions
+from po4ao.common.config import BusConfig
 from po4ao.common.service.options import to_argv
+from po4ao.common.transport.bus import Bus, endpoint, free_port
+from po4ao.common.transport.keys import Keys
+from po4ao.common.transport.messages import MessageError, Status, decode
 from po4ao.learner.options import LearnerOptions
 from po4ao.plant.options import PlantOptions
 
@@ -135,7 +135,7 @@ class Watch:
     def close(self) -> None:
         self.bus.close()
 
-    def __enter__(self) -> "Watch":
+    def __enter__(self) -> Watch:
         return self
 
     def __exit__(self, *exc: object) -> None:

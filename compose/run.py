@@ -38,16 +38,15 @@ import shutil
 import sys
 import threading
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from collections.abc import Callable, Mapping
 from typing import Any
 
-from po4ao.common.service import cli
+from po4ao.actor.options import CONTROLLERS, ActorOptions
 from po4ao.common import config as config_mod
 from po4ao.common.rerun_log import Fleet, RerunTarget, parse_target
-
-from po4ao.actor.options import CONTROLLERS, ActorOptions
+from po4ao.common.service import cli
 from po4ao.common.service.options import add_options, options_from_args
 from po4ao.learner.checkpoint import episode_dir
 from po4ao.learner.options import LearnerOptions

@@ -18,18 +18,18 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from po4ao.common.service import cli
-from po4ao.common import config as config_mod
-from po4ao.common.transport.bus_types import DEFAULT_ENDPOINT
-from po4ao.common.rerun_log import Fleet, parse_target
-
-from .children import STOP_TIMEOUT_S, ChildFailed, Children, console_script
-from .launch import Watch, core_plan, start_services
 from po4ao.actor.options import CONTROLLERS, ActorOptions
+from po4ao.common import config as config_mod
+from po4ao.common.rerun_log import Fleet, parse_target
+from po4ao.common.service import cli
 from po4ao.common.service.options import add_options, options_from_args
+from po4ao.common.transport.bus_types import DEFAULT_ENDPOINT
 from po4ao.console.options import DEFAULT_PORT as CONSOLE_PORT
 from po4ao.learner.options import LearnerOptions
 from po4ao.plant.options import PlantOptions
+
+from .children import STOP_TIMEOUT_S, ChildFailed, Children, console_script
+from .launch import Watch, core_plan, start_services
 
 log = logging.getLogger("po4ao.compose")
 

@@ -18,6 +18,7 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
+from po4ao.common.transport.bus_types import BusLike
 from po4ao.common.transport.keys import SERVICES, Keys
 from po4ao.common.transport.messages import Calibration, MessageError, Science, Status, decode
 
@@ -92,7 +93,7 @@ class Feed:
 
     `clock()` [s] is the series' time base (monotonic; the series' t is from the feed's creation)."""
 
-    def __init__(self, bus: Any, keys: Keys, *, period_s: float = 0.25, history_s: float = 600.0,
+    def __init__(self, bus: BusLike, keys: Keys, *, period_s: float = 0.25, history_s: float = 600.0,
                  clock: Callable[[], float] = time.monotonic):
         self.bus, self.keys, self.period_s, self.clock = bus, keys, period_s, clock
         self.t0 = clock()
@@ -118,7 +119,7 @@ class Feed:
         self.answers: dict[str, dict] = {}
         """The last answer of each service to a request from this console (the reply as a dict)."""
 
-    def start(self) -> "Feed":
+    def start(self) -> Feed:
         for s in SERVICES:
             self.bus.subscribe_callback(self.keys.status(s), self._on_status)
             self.bus.watch_liveliness(self.keys.alive_any(s), lambda key, up, s=s: self._on_alive(s, key, up))

@@ -24,6 +24,7 @@ from po4ao.common.config import BusConfig
 from po4ao.common.service import cli
 from po4ao.common.service.affinity import background_thread
 from po4ao.common.service.options import OptionError, add_options, options_from_args
+from po4ao.common.transport.bus_types import BusLike
 from po4ao.common.transport.calibration_link import fetch_calibration
 from po4ao.common.transport.control_link import ControlClient
 from po4ao.common.transport.keys import SERVICES, Keys
@@ -40,7 +41,7 @@ class Console:
     """The console's bus side: the feed, the control client, the images, and the threads that tick
     the feed, poll the services' control state and fetch the calibration. A context manager."""
 
-    def __init__(self, bus: Any, keys: Keys, opts: ConsoleOptions):
+    def __init__(self, bus: BusLike, keys: Keys, opts: ConsoleOptions):
         self.bus, self.keys, self.opts = bus, keys, opts
         self.feed = Feed(bus, keys, period_s=opts.period_s, history_s=opts.history_s).start()
         self.control = ControlClient(bus, keys).start()
@@ -87,7 +88,7 @@ class Console:
             t.join(timeout=3)
         self.control.close()
 
-    def __enter__(self) -> "Console":
+    def __enter__(self) -> Console:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -37,16 +37,23 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from po4ao.common import config as config_mod
 from po4ao.common.rerun_log import Recorder
-from po4ao.common.service.affinity import AffinityError, describe_cpus, pin_to_cpus, single_torch_thread
+from po4ao.common.service.affinity import (
+    AffinityError,
+    describe_cpus,
+    pin_to_cpus,
+    single_torch_thread,
+)
 from po4ao.common.service.counting import Counters, merged
 from po4ao.common.service.options import Invocation, OptionError, ServiceCommand
+from po4ao.common.transport.bus_types import BusLike
 from po4ao.common.transport.calibration_link import fetch_calibration
 from po4ao.common.transport.control_link import ControlRefused, ControlServer
 from po4ao.common.transport.keys import Keys
@@ -73,7 +80,7 @@ def resolve_device(choice: str) -> str:
     if choice == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     if choice == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("--device cuda: torch sees no CUDA device (torch %s)" % torch.__version__)
+        raise RuntimeError(f"--device cuda: torch sees no CUDA device (torch {torch.__version__})")
     return choice
 
 
@@ -114,7 +121,7 @@ class LearnerService:
     calibration came. `trainer_factory(cfg, mask, modal_basis, n_controlled, device)` replaces the
     `Trainer` (tests)."""
 
-    def __init__(self, cfg: config_mod.Config, bus: Any, keys: Keys, opts: LearnerOptions, *,
+    def __init__(self, cfg: config_mod.Config, bus: BusLike, keys: Keys, opts: LearnerOptions, *,
                  stop: threading.Event | None = None, trainer_factory: Callable[..., Any] | None = None,
                  recorder: Recorder | None = None, device: str = "cpu"):
         self.cfg, self.bus, self.keys, self.opts, self.device = cfg, bus, keys, opts, device

@@ -38,8 +38,16 @@ import numpy as np
 import torch
 
 from po4ao.common.config import PO4AOConfig
-from po4ao.common.control.networks import (Dynamics, Policy, make_arch, modal_coefficients, modal_projection,
-                                           policy_tensors, same_architecture, to_grid)
+from po4ao.common.control.networks import (
+    Dynamics,
+    Policy,
+    make_arch,
+    modal_coefficients,
+    modal_projection,
+    policy_tensors,
+    same_architecture,
+    to_grid,
+)
 
 from .precision import resolve_precision
 from .replay import Replay, WindowCounts

@@ -7,8 +7,8 @@ v_t = leak v_(t-1) - g o_t).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 

@@ -16,7 +16,6 @@ Vibrations and the science camera are the plant's own models on OOPAO's pupil.
 
 from __future__ import annotations
 
-import collections
 import contextlib
 import copy
 import dataclasses
@@ -32,6 +31,7 @@ from po4ao.common.geometry import DMGeometry
 
 from .calibration import Calibration, calibrate
 from .sim.atmosphere import R0_WAVELENGTH_M
+from .sim.delay_line import DelayLine
 from .sim.detector import photons_per_frame
 from .sim.modal_basis import MODE_RMS_M, pupil_phase_covariance
 from .sim.pupil import Pupil
@@ -202,6 +202,7 @@ class OOPAOSystem:
         self._oo = _oopao()
         self.dt_s = 1.0 / cfg.loop.loop_hz
         self.delay = cfg.loop.delay_frames
+        self._line = DelayLine(self.delay)
         self.geometry, order = geometry_of(dm, cfg.telescope.diameter_m / cfg.dm.pupil_pitches)
         self.dm = OOPAODM(dm, order, cfg.dm.stroke_m)
         self.wfs = _WFSView(wfs)
@@ -227,7 +228,7 @@ class OOPAOSystem:
         self.reset(cfg.plant.seed)
 
     @classmethod
-    def from_config(cls, cfg: Config) -> "OOPAOSystem":
+    def from_config(cls, cfg: Config) -> OOPAOSystem:
         """The OOPAO model of a config: same telescope, atmosphere, DM, pyramid and guide star as `AOSystem`."""
         return cls(cfg, **build_objects(cfg))
 
@@ -294,29 +295,26 @@ class OOPAOSystem:
         self.dm.reset()
         self.science.reset()
         n_act = self.geometry.n_valid
-        self._pending = collections.deque([np.zeros(n_act)] * (self.delay - 1))
+        self._line.reset(n_act)
         self.frame = 0
         return self._observe(self.dm.apply(np.zeros(n_act)))
 
     def step(self, command: np.ndarray) -> Frame:
         """Queue v_t (full DM command, computed from frame t) and measure frame t + 1."""
-        self._pending.append(np.asarray(command, dtype=float))
+        self._line.push(command)
         return self._advance()
 
     def step_ahead(self) -> Frame:
         """Measure frame t + 1 before v_t is known (delay >= 2); `queue(v_t)` must follow."""
-        if len(self._pending) != self.delay - 1 or self.delay < 2:
-            raise RuntimeError("step_ahead needs a delay of 2 frames or more, and queue(v_t) after each")
+        self._line.check_ahead()
         return self._advance()
 
     def queue(self, command: np.ndarray) -> None:
         """v_t after a `step_ahead()` (it takes effect d frames after frame t)."""
-        if len(self._pending) != self.delay - 2:
-            raise RuntimeError("queue(v_t) follows a step_ahead()")
-        self._pending.append(np.asarray(command, dtype=float))
+        self._line.queue(command)
 
     def _advance(self) -> Frame:
-        applied = self.dm.apply(self._pending.popleft())
+        applied = self.dm.apply(self._line.pop())
         self.oopao["atm"].update()
         self.vibrations.step()
         self.frame += 1
@@ -349,6 +347,22 @@ class OOPAOSystem:
             return self._propagate(False, self.cfg.wfs.noise if noise is None else noise)
         finally:
             self._vib_map.OPD = np.zeros_like(self._vib_map.OPD)
+
+    def probe(self, opd: np.ndarray) -> np.ndarray:
+        """Noise-free slopes of an optical path map [m] alone (the DM flat while it is measured), the
+        loop's state untouched (the optical-gain probes)."""
+        restore = self.dm.oopao.coefs.copy()
+        self.dm.oopao.coefs = np.zeros(len(self.dm.order))
+        try:
+            return self.measure(opd, noise=False)
+        finally:
+            self.dm.oopao.coefs = restore
+
+    def command_opd(self, command: np.ndarray) -> np.ndarray:
+        """The DM's optical path of a command on the pupil grid, zero outside the pupil [m]."""
+        out = np.zeros(self._mask.shape)
+        out[self._mask] = self.mode_opd(np.asarray(command)[:, None])[:, 0]
+        return out
 
     def reconstruct(self, s: np.ndarray) -> np.ndarray:
         """o = C (s - s_ref) [command units]."""
@@ -429,10 +443,10 @@ def serve(*, tel: Any, atm: Any, dm: Any, wfs: Any, M2C: np.ndarray | None = Non
     def body(inv):
         cfg = config_for(inv.cfg, tel=tel, atm=atm, dm=dm, wfs=wfs, M2C=M2C, loop=loop)
         star = ngs if ngs is not None else tel.src
-        return service._serve(dataclasses.replace(inv, cfg=cfg),
-                              lambda c: OOPAOSystem(c, tel=tel, ngs=star, atm=atm, dm=dm, wfs=wfs, M2C=M2C))
+        return service.serve(dataclasses.replace(inv, cfg=cfg),
+                             lambda c: OOPAOSystem(c, tel=tel, ngs=star, atm=atm, dm=dm, wfs=wfs, M2C=M2C))
 
-    return run_service("plant", service.DESCRIPTION, PlantOptions, body, service._describe, argv)
+    return run_service("plant", service.DESCRIPTION, PlantOptions, body, service.describe, argv)
 
 
 __all__ = ["OOPAOSystem", "OOPAODM", "OOPAOPupil", "build_objects", "config_for", "geometry_of", "serve"]

@@ -11,45 +11,25 @@ backend (`OOPAOSystem`) alike.
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
+
+from .model import PlantModel
 
 MODE_GROUPS = {"tip/tilt": (0, 2), "low": (2, 10), "middle": (10, 60), "high": (60, None)}
 """KL mode groups of the reports, as 0-based [first, last) ranges (None: to the last controlled)."""
 
 
-def mode_opd(system: Any, command: np.ndarray) -> np.ndarray:
-    """The DM's optical path of a command on the pupil grid, zero outside the pupil, either backend [m]."""
-    if hasattr(system, "mode_opd"):  # OOPAO
-        out = np.zeros((system.pupil.n_px, system.pupil.n_px))
-        out[system.pupil.mask] = system.mode_opd(command[:, None])[:, 0]
-        return out
-    return system.dm.opd(command) * system.pupil.mask
-
-
-def optical_gains(system: Any, residual: np.ndarray, modes: list[int] | None = None) -> np.ndarray:
+def optical_gains(system: PlantModel, residual: np.ndarray, modes: list[int] | None = None) -> np.ndarray:
     """Each mode's push-pull response around `residual` (a residual optical path map on the pupil
     grid [m]) over its calibration: the optical gains of `modes` (default: every controlled mode) [-]."""
     cal = system.calibration
     amp = system.cfg.wfs.calibration_amplitude_nm
     modes = list(range(cal.n_controlled)) if modes is None else list(modes)
-    saved = getattr(system, "last_wfs", None)
-    restore = None
-    if hasattr(system, "mode_opd"):  # OOPAO's `measure` adds the DM's shape: flat while probing
-        restore = system.dm.oopao.coefs.copy()
-        system.dm.oopao.coefs = np.zeros(len(system.dm.order))
-    try:
-        out = np.empty(len(modes))
-        for n, k in enumerate(modes):
-            probe = mode_opd(system, amp * cal.modal_basis[:, k])
-            ds = system.measure(residual + probe, noise=False) - system.measure(residual - probe, noise=False)
-            out[n] = float(cal.modal_reconstructor[k] @ ds) / (2 * amp)
-    finally:
-        if restore is not None:
-            system.dm.oopao.coefs = restore
-        if saved is not None:
-            system.last_wfs = saved
+    out = np.empty(len(modes))
+    for n, k in enumerate(modes):
+        probe = system.command_opd(amp * cal.modal_basis[:, k])
+        ds = system.probe(residual + probe) - system.probe(residual - probe)
+        out[n] = float(cal.modal_reconstructor[k] @ ds) / (2 * amp)
     return out
 
 

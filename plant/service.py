@@ -31,30 +31,40 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
-from po4ao.common.service.options import Invocation, ServiceCommand
 from po4ao.common import config as config_mod
+from po4ao.common.rerun_log import ColumnBuffer, Recorder
 from po4ao.common.service.affinity import lower_this_thread, try_realtime_priority
+from po4ao.common.service.counting import merged
+from po4ao.common.service.options import Invocation
+from po4ao.common.telemetry import TelemetryWriter
+from po4ao.common.transport.bus_types import BusLike
 from po4ao.common.transport.control_link import ControlServer
 from po4ao.common.transport.frame_codec import FrameReader, ObsWriter
 from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.messages import (
-    OPTICAL_GAIN_RANGE, Calibration, Cmd, ControlRequest, MessageError, OpticalGains, Science, Status, encode,
+    OPTICAL_GAIN_RANGE,
+    Calibration,
+    Cmd,
+    ControlRequest,
+    MessageError,
+    OpticalGains,
+    Science,
+    Status,
+    encode,
 )
-from po4ao.common.rerun_log import ColumnBuffer, Recorder
-from po4ao.common.service.counting import merged
-from po4ao.common.telemetry import TelemetryWriter
 
 from .accounting import LoopTiming, PlantCounters
 from .clock import Clock, SystemClock
 from .injection import DropInjector
+from .model import PlantModel
 from .options import PlantOptions
 from .stepper import SystemStepper, run_standalone
-from .sim.system import AOSystem
 
 log = logging.getLogger("po4ao.plant")
 
@@ -92,7 +102,7 @@ class PlantService:
     so that a test can run the loops on simulated time. `stop` ends the run between frames.
     """
 
-    def __init__(self, stepper: SystemStepper, bus: Any, keys_or_bus_cfg: Keys | config_mod.BusConfig,
+    def __init__(self, stepper: SystemStepper, bus: BusLike, keys_or_bus_cfg: Keys | config_mod.BusConfig,
                  opts: PlantOptions, *, clock: Clock | None = None, recorder: Recorder | None = None,
                  stop: threading.Event | None = None):
         self.stepper = stepper
@@ -526,18 +536,9 @@ DESCRIPTION = ("The simulated telescope + single-conjugate AO system (PAPYRUS by
                "and applies commands over Zenoh, or runs its own integrator (--standalone).")
 
 
-def build_system(cfg: config_mod.Config) -> Any:
-    """The plant's optical model for `plant.backend`: `AOSystem` ('native') or `OOPAOSystem` ('oopao');
-    both have the interface `SystemStepper` drives."""
-    if cfg.plant.backend == "oopao":
-        from .oopao import OOPAOSystem
-
-        return OOPAOSystem.from_config(cfg)
-    return AOSystem(cfg)
-
-
-def _serve(inv: Invocation, make_system: Callable[[config_mod.Config], Any] = build_system) -> dict[str, Any]:
-    """The plant's body: `make_system(cfg)` builds the model (default: `build_system`)."""
+def serve(inv: Invocation, make_system: Callable[[config_mod.Config], PlantModel]) -> dict[str, Any]:
+    """The plant's body (`po4ao.plant.main`, and `po4ao.plant.oopao.serve` on a user's own OOPAO
+    objects): `make_system(cfg)` builds the model."""
     cfg, opts = inv.cfg, inv.opts
     if opts.backend is not None:
         cfg.plant.backend = opts.backend
@@ -573,7 +574,8 @@ def _serve(inv: Invocation, make_system: Callable[[config_mod.Config], Any] = bu
             telemetry.close()
 
 
-def _describe(summary: dict[str, Any]) -> str:
+def describe(summary: dict[str, Any]) -> str:
+    """The plant's one-line summary of a run (the command line's last log line)."""
     return (f"{summary['scenario']}: {summary['frames']} frames at {summary['frames_per_s']:.0f} frames/s, "
             f"residual {summary['residual_nm_rms']:.1f} nm rms (open loop {summary['open_loop_nm_rms']:.1f}, "
             f"oracle {summary['oracle_nm_rms']:.1f}), Strehl at {summary['science_wavelength_nm']:.0f} nm "
@@ -581,8 +583,4 @@ def _describe(summary: dict[str, Any]) -> str:
             f"saturation {summary['saturation_fraction']:.2%}")
 
 
-COMMAND = ServiceCommand("plant", DESCRIPTION, PlantOptions, _serve, _describe)
-main, build_parser = COMMAND.main, COMMAND.build_parser
-
-
-__all__ = ["PlantService", "build_system", "main", "build_parser", "run_standalone"]
+__all__ = ["DESCRIPTION", "PlantService", "describe", "run_standalone", "serve"]

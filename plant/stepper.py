@@ -21,6 +21,7 @@ from po4ao.common.control.integrator import Integrator, integrator_step
 from po4ao.common.telemetry import TelemetryWriter
 from po4ao.common.transport.messages import APPLIED_SOURCES
 
+from .model import PlantModel
 from .optical_gains import group_medians, optical_gains
 from .sim.system import AOSystem, Frame
 
@@ -32,7 +33,7 @@ ROW_KEYS = ("residual_nm", "open_loop_nm", "oracle_nm", "strehl", "n_saturated",
 
 
 class SystemStepper:
-    """Steps an `AOSystem` frame by frame: `reset` gives frame 0, `advance(command)` records the
+    """Steps a plant model (`PlantModel`: `AOSystem` or `OOPAOSystem`) frame by frame: `reset` gives frame 0, `advance(command)` records the
     current frame with the command answering it and steps to the next; keeps the figures of every
     frame (ROW_KEYS) and, when given a writer, the telemetry.
 
@@ -41,7 +42,7 @@ class SystemStepper:
     experiment sets it to the first frame of its evaluation window, the same for every controller.
     """
 
-    def __init__(self, system: AOSystem, frames: int | None = None, telemetry: TelemetryWriter | None = None,
+    def __init__(self, system: PlantModel, frames: int | None = None, telemetry: TelemetryWriter | None = None,
                  stats_from: int | None = None, optical_gain_every: int | None = None):
         self.system = system
         self.frames = frames
@@ -323,7 +324,7 @@ def run_standalone(
     progress: bool = True,
     stop: threading.Event | None = None,
     stats_from: int | None = None,
-    system: Any = None,
+    system: PlantModel | None = None,
 ) -> dict[str, Any]:
     """Closed loop on the plant's internal integrator, no bus: `frames` frames from reset (or until `stop`),
     on `system` (default: `AOSystem(cfg)`). `progress`: a progress bar; without it, a PROGRESS_LINE

@@ -8,12 +8,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import signal
+import sys
 import threading
 from collections.abc import Iterator
-import sys
 
-from po4ao.common.transport.bus_types import DEFAULT_ENDPOINT
 from po4ao.common.config import BusConfig, field_docs
+from po4ao.common.transport.bus_types import DEFAULT_ENDPOINT
 from po4ao.common.transport.keys import check_loop
 
 # ---------------------------------------------------------------------------------------------

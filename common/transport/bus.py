@@ -55,17 +55,19 @@ import socket
 import threading
 import time
 import weakref
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import zenoh
 
+from po4ao.common.config import BusConfig
 from po4ao.common.transport.bus_types import (
-    HandleOwner,
-    BusError,
     DEFAULT_ENDPOINT,
     DEFAULT_SIZE,
+    BusError,
     Handle,
+    HandleOwner,
     Publisher,
     Sample,
     Subscription,
@@ -74,7 +76,6 @@ from po4ao.common.transport.bus_types import (
     check_role,
     safe_call,
 )
-from po4ao.common.config import BusConfig
 from po4ao.common.transport.keys import check_loop
 
 __all__ = [
@@ -143,7 +144,7 @@ def _is_loopback(ep: str) -> bool:
     return host.startswith("127.") or host in ("localhost", "::1")
 
 
-def zenoh_config(cfg: BusConfig, *, role: str) -> "zenoh.Config":
+def zenoh_config(cfg: BusConfig, *, role: str) -> zenoh.Config:
     """The Zenoh config of a session: the one place one is built.
 
     Order: `cfg.zenoh_config` (a JSON5 file) if given; then the flags (`cfg.mode`, and
@@ -234,7 +235,7 @@ _BLOCK = zenoh.CongestionControl.BLOCK
 _PUT = zenoh.SampleKind.PUT
 
 
-def _to_sample(s: "zenoh.Sample") -> Sample:
+def _to_sample(s: zenoh.Sample) -> Sample:
     return Sample(s.payload.to_bytes(), str(s.key_expr), time.perf_counter_ns())
 
 
@@ -242,7 +243,7 @@ def _as_bytes(payload: Any) -> bytes | bytearray:
     return payload if isinstance(payload, (bytes, bytearray)) else bytes(payload)
 
 
-_OPEN_BUSES: "weakref.WeakSet[Bus]" = weakref.WeakSet()
+_OPEN_BUSES: weakref.WeakSet[Bus] = weakref.WeakSet()
 
 
 @atexit.register
@@ -358,7 +359,7 @@ class Bus(HandleOwner):
         sub = Subscription(key, kind, DEFAULT_SIZE.get(kind, 1) if size is None else size)
         push = sub._push
 
-        def on_sample(s: "zenoh.Sample") -> None:
+        def on_sample(s: zenoh.Sample) -> None:
             if s.kind != _PUT:
                 return
             push(_to_sample(s), reliable=s.congestion_control == _BLOCK)
@@ -373,7 +374,7 @@ class Bus(HandleOwner):
         self._check_open()
         check_key_expr(key)
 
-        def on_sample(s: "zenoh.Sample") -> None:
+        def on_sample(s: zenoh.Sample) -> None:
             if s.kind == _PUT:
                 safe_call(callback, _to_sample(s), what=f"subscriber callback on {key}")
 
@@ -389,7 +390,7 @@ class Bus(HandleOwner):
         check_key_expr(key)
         concrete = "*" not in key
 
-        def on_query(q: "zenoh.Query") -> None:
+        def on_query(q: zenoh.Query) -> None:
             try:
                 payload = q.payload.to_bytes() if q.payload is not None else None
                 try:
@@ -448,7 +449,7 @@ class Bus(HandleOwner):
         self._check_open()
         check_key_expr(key_expr)
 
-        def on_sample(s: "zenoh.Sample") -> None:
+        def on_sample(s: zenoh.Sample) -> None:
             safe_call(callback, str(s.key_expr), s.kind == _PUT, what=f"liveliness watcher on {key_expr}")
 
         zsub = self._session.liveliness().declare_subscriber(key_expr, on_sample, history=True)

@@ -6,15 +6,16 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import Any
 
 from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.messages import Calibration, MessageError, decode
 
+from .bus_types import BusLike
+
 log = logging.getLogger(__name__)
 
 
-def fetch_calibration(bus: Any, keys: Keys, *, timeout_s: float, stop: threading.Event | None = None,
+def fetch_calibration(bus: BusLike, keys: Keys, *, timeout_s: float, stop: threading.Event | None = None,
                       logger: logging.Logger | None = None) -> Calibration | None:
     """Query `plant/calibration` until a valid reply comes, at most `timeout_s` [s]; None on
     timeout or stop. Invalid replies are logged and the query retried."""

@@ -22,13 +22,21 @@ import dataclasses
 import logging
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from po4ao.common.service.counting import Counters, Rejections
 from po4ao.common.transport.keys import Keys, check_service
 from po4ao.common.transport.messages import (  # noqa: F401 - CONTROL_REASONS re-exported: the link's public name
-    CONTROL_REASONS, ControlReply, ControlRequest, MessageError, decode, encode,
+    CONTROL_REASONS,
+    ControlReply,
+    ControlRequest,
+    MessageError,
+    decode,
+    encode,
 )
+
+from .bus_types import BusLike
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +98,7 @@ class ControlServer:
     request at a time.
     """
 
-    def __init__(self, bus: Any, keys: Keys, service: str, handle: Callable[[ControlRequest], Any],
+    def __init__(self, bus: BusLike, keys: Keys, service: str, handle: Callable[[ControlRequest], Any],
                  state: Callable[[], dict], *, logger: logging.Logger | None = None) -> None:
         self.bus, self.keys, self.service = bus, keys, check_service(service)
         self._handle, self._state = handle, state
@@ -102,7 +110,7 @@ class ControlServer:
         self._seq = 0
         self._handles: list[Any] = []
 
-    def start(self) -> "ControlServer":
+    def start(self) -> ControlServer:
         """Watch the console tokens, then declare the queryable (trust is known before the first query)."""
         self._handles.append(self.bus.watch_liveliness(self.keys.console_any, self._on_console))
         self._handles.append(self.bus.queryable(self.keys.control(self.service), self._answer))
@@ -194,14 +202,14 @@ class ControlServer:
 class ControlClient:
     """The console's end: declares this session's console token and sends requests."""
 
-    def __init__(self, bus: Any, keys: Keys) -> None:
+    def __init__(self, bus: BusLike, keys: Keys) -> None:
         self.bus, self.keys = bus, keys
         self._token: Any = None
         self._started = 0.0
         self._seq = 0
         self._lock = threading.Lock()
 
-    def start(self) -> "ControlClient":
+    def start(self) -> ControlClient:
         """Declare `keys.console_token(bus.zid)`: the loop's services obey this session from now on."""
         self._token = self.bus.liveliness_token(self.keys.console_token(self.bus.zid))
         self._started = time.monotonic()

@@ -30,12 +30,14 @@ import threading
 import time
 import uuid
 import weakref
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
+from po4ao.common.config import BusConfig
 from po4ao.common.transport.bus_types import (
-    HandleOwner,
     DEFAULT_SIZE,
     Handle,
+    HandleOwner,
     Publisher,
     Sample,
     Subscription,
@@ -46,7 +48,6 @@ from po4ao.common.transport.bus_types import (
     intersects,
     safe_call,
 )
-from po4ao.common.config import BusConfig
 from po4ao.common.transport.keys import check_loop
 
 __all__ = ["FakeBus", "FakeNetwork", "Handle", "Publisher", "Sample", "Subscription"]

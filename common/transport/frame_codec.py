@@ -26,7 +26,17 @@ import msgpack
 import numpy as np
 
 from po4ao.common.transport.messages import (
-    _CHECKS, _KEYS, APPLIED_SOURCES, MAX_BYTES, VERSION, Cmd, Message, MessageError, Obs, decode, wire_fields,
+    _CHECKS,
+    _KEYS,
+    APPLIED_SOURCES,
+    MAX_BYTES,
+    VERSION,
+    Cmd,
+    Message,
+    MessageError,
+    Obs,
+    decode,
+    wire_fields,
 )
 from po4ao.common.transport.wire import Array, Bool, Float, Int, Str
 

@@ -33,8 +33,22 @@ import numpy as np
 
 from po4ao.common.transport.keys import MAX_LOOP_LEN, SERVICES, check_loop
 from po4ao.common.transport.wire import (  # noqa: F401 - re-exported: the messages' public names
-    MAX_NDIM, MAX_NESTING, MAX_POLICY_ELEMENTS, REASONS, Arch, Array, Bool, Counters, Float, Int, MessageError, Str,
-    Tensors, rule_of, type_name, wire,
+    MAX_NDIM,
+    MAX_NESTING,
+    MAX_POLICY_ELEMENTS,
+    REASONS,
+    Arch,
+    Array,
+    Bool,
+    Counters,
+    Float,
+    Int,
+    MessageError,
+    Str,
+    Tensors,
+    rule_of,
+    type_name,
+    wire,
 )
 
 VERSION = 1

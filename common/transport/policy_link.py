@@ -21,8 +21,9 @@ import collections
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -30,6 +31,8 @@ from po4ao.common.service.affinity import background_thread
 from po4ao.common.service.counting import Counters, Rejections, rejections
 from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.messages import MessageError, PolicyHeld, PolicyWeights, decode, encode
+
+from .bus_types import BusLike
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +60,7 @@ class PolicyPublisher:
     """The learner's end: `newest_on_loop()` before the first version, then `publish(...)` after
     each training cycle; the newest publication answers `learner/policy/latest`."""
 
-    def __init__(self, bus: Any, keys: Keys, *, logger: logging.Logger | None = None):
+    def __init__(self, bus: BusLike, keys: Keys, *, logger: logging.Logger | None = None):
         self.bus, self.keys = bus, keys
         self._log = logger or log
         self.counters = PublisherCounters()
@@ -66,7 +69,7 @@ class PolicyPublisher:
         self._latest: bytes | None = None
         self._latest_lock = threading.Lock()
 
-    def start(self) -> "PolicyPublisher":
+    def start(self) -> PolicyPublisher:
         """Declare the publisher and the `latest` queryable."""
         self._pub = self.bus.publisher(self.keys.policy, kind="reliable")
         self.bus.queryable(self.keys.policy_latest, self._answer_latest)
@@ -166,7 +169,7 @@ class PolicyClient:
     policy to the runner, which only keeps a reference until its episode boundary. `held` is the
     newest version taken, which `actor/policy/held/<zid>` answers."""
 
-    def __init__(self, bus: Any, keys: Keys, *, build: Build | None = None, logger: logging.Logger | None = None):
+    def __init__(self, bus: BusLike, keys: Keys, *, build: Build | None = None, logger: logging.Logger | None = None):
         self.bus, self.keys = bus, keys
         self._build = build or (lambda arch, tensors: (arch, tensors))
         self._log = logger or log
@@ -182,7 +185,7 @@ class PolicyClient:
         self._builder: threading.Thread | None = None
         self._held_seq = 0
 
-    def answer_held(self) -> "PolicyClient":
+    def answer_held(self) -> PolicyClient:
         """Declare the held queryable only (an actor that takes no weights holds version 0 and says so)."""
         self.bus.queryable(self.keys.policy_held(self.bus.zid), self._answer_held)
         return self

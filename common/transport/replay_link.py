@@ -32,6 +32,8 @@ from po4ao.common.service.counting import Counters, Rejections, merged, rejectio
 from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.messages import MessageError, ReplayChunk, ReplayHead, decode, encode
 
+from .bus_types import BusLike
+
 log = logging.getLogger(__name__)
 
 REPLAY_KEEP = 32
@@ -77,7 +79,7 @@ class ReplaySender:
     per-frame path; the last `keep` chunks answer resend queries; the head queryable answers how many
     were shipped."""
 
-    def __init__(self, bus: Any, keys: Keys, *, keep: int = REPLAY_KEEP, logger: logging.Logger | None = None):
+    def __init__(self, bus: BusLike, keys: Keys, *, keep: int = REPLAY_KEEP, logger: logging.Logger | None = None):
         self.bus, self.keys, self.keep = bus, keys, keep
         self._log = logger or log
         self.counters = SenderCounters(rejected_resend=Rejections("replay resend query", self._log))
@@ -88,7 +90,7 @@ class ReplaySender:
         self._head_seq = 0
         self._thread: threading.Thread | None = None
 
-    def start(self) -> "ReplaySender":
+    def start(self) -> ReplaySender:
         """Declare the publisher and both queryables, start the sender thread."""
         pub = self.bus.publisher(self.keys.replay, kind="reliable")
         self.bus.queryable(self.keys.replay_resend(self.bus.zid), self._answer_resend)
@@ -289,7 +291,7 @@ class ReplayReceiver:
     recovery thread asks the sender's head and fetches what is missing. Accepted chunks queue up
     for `take()` (`wait()` blocks until one is there)."""
 
-    def __init__(self, bus: Any, keys: Keys, *, logger: logging.Logger | None = None,
+    def __init__(self, bus: BusLike, keys: Keys, *, logger: logging.Logger | None = None,
                  recover_period_s: float = RECOVER_PERIOD_S, give_up_s: float = RECOVER_GIVE_UP_S,
                  tail_grace_s: float = TAIL_GRACE_S):
         self.bus, self.keys = bus, keys
@@ -307,11 +309,11 @@ class ReplayReceiver:
         self._threads: list[threading.Thread] = []
 
     # -- the service's side ------------------------------------------------------------------------
-    def subscribe(self) -> "ReplayReceiver":
+    def subscribe(self) -> ReplayReceiver:
         self._sub = self.bus.subscribe(self.keys.replay, kind="fifo")
         return self
 
-    def start(self, n_act: int) -> "ReplayReceiver":
+    def start(self, n_act: int) -> ReplayReceiver:
         """Decode with `n_act` actuators from now on; start the receive and recovery threads."""
         if self._sub is None:
             self.subscribe()

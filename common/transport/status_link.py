@@ -9,11 +9,13 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
 
 from po4ao.common.service.affinity import background_thread
 from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.messages import MessageError, Status, decode, encode
+
+from .bus_types import BusLike
 
 log = logging.getLogger(__name__)
 
@@ -26,7 +28,7 @@ class StatusPublisher:
     tolerant of values being updated concurrently (plain ints and floats are).
     """
 
-    def __init__(self, bus: Any, keys: Keys, service: str, snapshot: Callable[[], tuple[str, dict, str]],
+    def __init__(self, bus: BusLike, keys: Keys, service: str, snapshot: Callable[[], tuple[str, dict, str]],
                  period_s: float = 1.0):
         self.keys, self.service, self.snapshot, self.period_s = keys, service, snapshot, period_s
         self._session = bus.zid
@@ -36,7 +38,7 @@ class StatusPublisher:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"{service}-status", daemon=True)
 
-    def start(self) -> "StatusPublisher":
+    def start(self) -> StatusPublisher:
         self._thread.start()
         return self
 
@@ -73,7 +75,7 @@ class StatusPublisher:
                 log.exception("final status publication failed")
 
 
-def wait_status(bus: Any, keys: Keys, service: str, pred: Callable[[Status], bool], timeout_s: float) -> Status | None:
+def wait_status(bus: BusLike, keys: Keys, service: str, pred: Callable[[Status], bool], timeout_s: float) -> Status | None:
     """The first `Status` of `service` received from now on for which `pred` holds, waiting at most
     `timeout_s` [s]; None if none did (undecodable ones are skipped). For monitors and tests: a
     wait on a state the services report (a counter reached, safe mode entered), never a fixed sleep."""

@@ -10,7 +10,6 @@ controller does.
 
 from __future__ import annotations
 
-import collections
 import math
 from dataclasses import dataclass
 
@@ -22,11 +21,12 @@ from po4ao.common.geometry import DMGeometry
 
 from ..calibration import Calibration, calibrate
 from .atmosphere import R0_WAVELENGTH_M, Atmosphere, r0_at
+from .convolutional_pyramid import ConvolutionalPyramid
+from .delay_line import DelayLine
 from .detector import EMCCD, photons_per_frame
 from .dm import DeformableMirror
 from .modal_basis import MODE_RMS_M, kl_basis, pupil_phase_covariance
 from .pupil import Pupil
-from .convolutional_pyramid import ConvolutionalPyramid
 from .pyramid import DiffractivePyramid, GeometricPyramid, slopes
 from .science import ScienceCamera
 from .vibration import Vibrations
@@ -87,6 +87,7 @@ class AOSystem:
         t, a, d, w = cfg.telescope, cfg.atmosphere, cfg.dm, cfg.wfs
         self.dt_s = 1.0 / cfg.loop.loop_hz
         self.delay = cfg.loop.delay_frames
+        self._line = DelayLine(self.delay)
         self.pupil = Pupil(t.n_pupil_px, t.diameter_m, t.central_obstruction)
         self.geometry = DMGeometry(d.n_act_across, d.n_valid)
         self.dm = DeformableMirror(self.geometry, self.pupil, d.pupil_pitches, d.coupling, d.stroke_m)
@@ -146,30 +147,27 @@ class AOSystem:
         if isinstance(self.wfs, ConvolutionalPyramid):
             self.wfs.reset()
         n_act = self.geometry.n_valid
-        self._pending = collections.deque([np.zeros(n_act)] * (self.delay - 1))
+        self._line.reset(n_act)
         self.frame = 0
         return self._observe(self.dm.apply(np.zeros(n_act)))
 
     def step(self, command: np.ndarray) -> Frame:
         """Queue v_t (full DM command, computed from frame t) and measure frame t + 1."""
-        self._pending.append(np.asarray(command, dtype=float))
+        self._line.push(command)
         return self._advance()
 
     def step_ahead(self) -> Frame:
         """Measure frame t + 1 before v_t is known (delay >= 2: frame t + 1 applies v_(t+1-d));
         `queue(v_t)` must come before the next step."""
-        if len(self._pending) != self.delay - 1 or self.delay < 2:
-            raise RuntimeError("step_ahead needs a delay of 2 frames or more, and queue(v_t) after each")
+        self._line.check_ahead()
         return self._advance()
 
     def queue(self, command: np.ndarray) -> None:
         """v_t after a `step_ahead()` (it takes effect d frames after frame t)."""
-        if len(self._pending) != self.delay - 2:
-            raise RuntimeError("queue(v_t) follows a step_ahead()")
-        self._pending.append(np.asarray(command, dtype=float))
+        self._line.queue(command)
 
     def _advance(self) -> Frame:
-        applied = self.dm.apply(self._pending.popleft())
+        applied = self.dm.apply(self._line.pop())
         self.atmosphere.step()
         self.vibrations.step()
         self.frame += 1
@@ -196,6 +194,20 @@ class AOSystem:
         self.last_wfs = q
         """The last WFS read, (4, n_valid subapertures) [e-] (noise off: fractions of the flux)."""
         return slopes(q)
+
+    def probe(self, opd: np.ndarray) -> np.ndarray:
+        """Noise-free WFS slopes of an optical path map [m] alone, the loop's state untouched (the
+        optical-gain probes)."""
+        saved = getattr(self, "last_wfs", None)
+        try:
+            return self.measure(opd, noise=False)
+        finally:
+            if saved is not None:
+                self.last_wfs = saved
+
+    def command_opd(self, command: np.ndarray) -> np.ndarray:
+        """The DM's optical path of a command on the pupil grid, zero outside the pupil [m]."""
+        return self.dm.opd(command) * self.pupil.mask
 
     def reconstruct(self, s: np.ndarray) -> np.ndarray:
         """o = C (s - s_ref) [command units]."""

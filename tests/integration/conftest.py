@@ -8,8 +8,8 @@ import uuid
 
 import pytest
 
-from po4ao.common.transport.bus import Bus, endpoint, free_port
 from po4ao.common.config import BusConfig
+from po4ao.common.transport.bus import Bus, endpoint, free_port
 from po4ao.compose.children import Child, console_script
 
 

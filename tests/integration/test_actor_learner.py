@@ -7,10 +7,10 @@ import time
 
 import numpy as np
 
+from po4ao.common.telemetry import read
 from po4ao.common.transport import messages as m
 from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.status_link import wait_status
-from po4ao.common.telemetry import read
 
 # Small learning settings for `tiny` (9x9 DM, 69 actuators): 200-frame episodes, 3 warm-up
 # episodes, a short pre-training, so that a whole warm-up -> policy run takes seconds.

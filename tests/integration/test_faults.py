@@ -11,15 +11,26 @@ import time
 import h5py
 import msgpack
 import numpy as np
-import pytest
 
 from po4ao.common import config
+from po4ao.common.control.networks import (
+    Policy,
+    make_arch,
+    modal_projection,
+    policy_tensors,
+)
 from po4ao.common.geometry import DMGeometry
-from po4ao.common.transport.keys import Keys
-from po4ao.common.transport.messages import Cmd, Obs, PolicyWeights, ReplayChunk, decode, encode
-from po4ao.common.control.networks import Policy, make_arch, modal_projection, policy_tensors
 from po4ao.common.rerun_log import entity_rows
 from po4ao.common.transport.calibration_link import fetch_calibration
+from po4ao.common.transport.keys import Keys
+from po4ao.common.transport.messages import (
+    Cmd,
+    Obs,
+    PolicyWeights,
+    ReplayChunk,
+    decode,
+    encode,
+)
 from po4ao.common.transport.status_link import wait_status
 
 TINY = ["--scenario", "tiny", "--set", "po4ao.episode_frames=200", "--set", "po4ao.warmup_episodes=2",
@@ -62,7 +73,7 @@ def _mutations(valid: bytes, array_field: str, rng: np.random.Generator, extra: 
 
 def _fuzz(pub, variants: list[bytes], n: int, rng: np.random.Generator, pause_s: float) -> None:
     assert pub.wait_matched(timeout_s=30), f"no subscriber on {pub.key}"  # a just-declared publisher's route
-    for i in range(n):
+    for _ in range(n):
         pub.put(variants[int(rng.integers(len(variants)))])
         if pause_s:
             time.sleep(pause_s)  # paces the publisher

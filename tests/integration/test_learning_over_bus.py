@@ -20,6 +20,7 @@ from po4ao.common import config
 
 sys.path.insert(0, str(Path(__file__).parent))  # pytest imports with importlib: the shared module by its folder
 from learning import FRAMES, expected_windows, integrator_scan, run_po4ao  # noqa: E402
+
 from po4ao.common.transport.messages import APPLIED_SOURCES
 
 DROP = 0.05

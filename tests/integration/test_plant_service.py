@@ -7,10 +7,10 @@ import json
 import msgpack
 import numpy as np
 
-from po4ao.common.transport import messages as m
 from po4ao.common.control.integrator import Integrator
-from po4ao.common.transport.keys import Keys
 from po4ao.common.telemetry import read
+from po4ao.common.transport import messages as m
+from po4ao.common.transport.keys import Keys
 
 FRAMES = 400
 BAD_VALUE = 0.7734  # never produced by the integrator below: shows whether a bad command reached the DM

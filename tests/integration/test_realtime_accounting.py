@@ -14,8 +14,16 @@ import numpy as np
 
 from po4ao.common.telemetry import read
 from po4ao.common.transport.keys import Keys
-from po4ao.common.transport.messages import (APPLIED_SOURCES, FLAG_HELD, FLAG_INTEGRATOR, FLAG_MISSING, FLAG_POLICY,
-                                             FLAG_SAFE, ReplayChunk, decode)
+from po4ao.common.transport.messages import (
+    APPLIED_SOURCES,
+    FLAG_HELD,
+    FLAG_INTEGRATOR,
+    FLAG_MISSING,
+    FLAG_POLICY,
+    FLAG_SAFE,
+    ReplayChunk,
+    decode,
+)
 from po4ao.common.transport.status_link import wait_status
 
 FRAMES = 25_000  # 50 s at 500 Hz

@@ -23,12 +23,12 @@ import h5py
 import numpy as np
 import pytest
 
-from po4ao.common.transport.bus import Bus, endpoint, free_port
 from po4ao.common.config import BusConfig, from_toml
+from po4ao.common.rerun_log import entity_rows
+from po4ao.common.transport.bus import Bus, endpoint, free_port
 from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.messages import Obs, decode
 from po4ao.common.transport.status_link import wait_status
-from po4ao.common.rerun_log import entity_rows
 from po4ao.compose.children import console_script
 from po4ao.plant.service import RERUN_COLUMNS, RERUN_IMAGE_EVERY, RERUN_PSF_EVERY
 

@@ -8,8 +8,8 @@ import re
 import shutil
 import subprocess
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import pytest
 
@@ -59,7 +59,7 @@ def test_the_documented_router_config_lets_each_host_do_only_its_own_job(tmp_pat
 
     def client(host: str) -> Bus:
         cfg = tmp_path / f"{host}.json5"
-        cfg.write_text('{ mode: "client", connect: { endpoints: ["tls/localhost:%d"] }, transport: { link: { tls: {'
+        cfg.write_text('{ mode: "client", connect: { endpoints: ["tls/localhost:%d"] }, transport: { link: { tls: {'  # noqa: UP031 - JSON5's braces
                        ' root_ca_certificate: "%s/ca.crt", connect_private_key: "%s/%s.key", connect_certificate: "%s/%s.crt",'
                        ' enable_mtls: true } } } }' % (port, tmp_path, tmp_path, host, tmp_path, host))
         return Bus(BusConfig(loop="papyrus", mode="client", zenoh_config=str(cfg)), role="client")
@@ -120,7 +120,7 @@ def test_the_documented_router_config_lets_each_host_do_only_its_own_job(tmp_pat
         # queries of the loop's state go through, answered by the plant's host only (the learner's
         # queryable on the same key was dropped: its marker shows the router had it first)
         for host in (actor, viewer):
-            assert _until(lambda: host.get(k.calibration, timeout_s=2)) == [b"calibration from the plant host"]
+            assert _until(lambda h=host: h.get(k.calibration, timeout_s=2)) == [b"calibration from the plant host"]
 
         # the console's host controls the plant: its token is trusted, its request obeyed
         operator = ControlClient(console, k).start()

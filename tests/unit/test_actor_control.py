@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 import torch
 
+from po4ao.actor.build import make_runner
 from po4ao.actor.episodes import EpisodeRunner
 from po4ao.actor.options import ActorOptions
-from po4ao.actor.runner import Runner, make_runner
+from po4ao.actor.runner import Runner
 from po4ao.actor.switching import SwitchingRunner
 from po4ao.common import config as config_mod
 from po4ao.common.config import BusConfig

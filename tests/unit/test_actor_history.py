@@ -13,9 +13,19 @@ import torch
 from po4ao.actor.episodes import EpisodeRunner
 from po4ao.actor.runner import IntegratorRunner
 from po4ao.common import config
-from po4ao.common.control.networks import Policy, make_arch, modal_projection, policy_tensors
+from po4ao.common.control.networks import (
+    Policy,
+    modal_projection,
+    policy_tensors,
+)
 from po4ao.common.transport import messages as m
-from po4ao.common.transport.messages import FLAG_HELD, FLAG_INTEGRATOR, FLAG_MISSING, FLAG_POLICY, FLAG_SAFE
+from po4ao.common.transport.messages import (
+    FLAG_HELD,
+    FLAG_INTEGRATOR,
+    FLAG_MISSING,
+    FLAG_POLICY,
+    FLAG_SAFE,
+)
 from po4ao.learner.replay import state_from_rows
 
 N = 5
@@ -259,7 +269,7 @@ def test_a_stale_prepared_step_is_recomputed_when_the_dm_did_not_take_the_comman
     for r, lp, lg in zip(runners, loops, logs):
         _drive(r, lp, pattern, lg)
     assert runners[0].action_corrections >= 6
-    for (o, v_fast, by, _), (_, v_ref, _, _) in zip(*logs):
+    for (_, v_fast, by, _), (_, v_ref, _, _) in zip(*logs):
         assert v_fast is None or by == "integrator" or np.max(np.abs(v_fast - v_ref)) <= 1e-5 * max(np.max(np.abs(v_ref)), 1e-3)
 
 

@@ -10,7 +10,14 @@ import numpy as np
 import pytest
 
 from po4ao.analysis import (
-    check_same_turbulence, compare, controller_metrics, episode_residuals, jsonable, load, modal_psd, tilt_psd,
+    check_same_turbulence,
+    compare,
+    controller_metrics,
+    episode_residuals,
+    jsonable,
+    load,
+    modal_psd,
+    tilt_psd,
     write_report,
 )
 from po4ao.analysis.report import learner_windows

@@ -11,11 +11,30 @@ from pathlib import Path
 
 import pytest
 
-from po4ao.analysis.bench import (ON_SKY, RunResult, aggregate, frames_to_beat, markdown, row_labels, scenario_table,
-                                  seed_rows, table_head, write_bench)
+from po4ao.analysis.bench import (
+    ON_SKY,
+    RunResult,
+    aggregate,
+    frames_to_beat,
+    markdown,
+    row_labels,
+    scenario_table,
+    seed_rows,
+    table_head,
+    write_bench,
+)
 from po4ao.analysis.compare import best_of, is_linear, table_order
 from po4ao.common import config as config_mod
-from po4ao.compose.bench import BenchOptions, Resume, linear_from, plan, po4ao_only, resume_state, run_options, take_phases
+from po4ao.compose.bench import (
+    BenchOptions,
+    Resume,
+    linear_from,
+    plan,
+    po4ao_only,
+    resume_state,
+    run_options,
+    take_phases,
+)
 from po4ao.compose.run import Phase, RunOptions, phases
 
 STARTS = [0, 200, 400, 600, 800, 1000]

@@ -22,6 +22,7 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
+from po4ao.common.config import BusConfig  # noqa: E402
 from po4ao.common.transport.bus import (  # noqa: E402
     DEFAULT_ENDPOINT,
     LEASE_MS,
@@ -34,7 +35,6 @@ from po4ao.common.transport.bus import (  # noqa: E402
     zenoh_config,
 )
 from po4ao.common.transport.bus_types import BusLike  # noqa: E402
-from po4ao.common.config import BusConfig  # noqa: E402
 
 WAIT_S = 10.0
 """Upper bound of every wait (only reached when a test fails)."""

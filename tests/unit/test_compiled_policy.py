@@ -16,14 +16,18 @@ import torch
 
 from po4ao.actor import kernels
 from po4ao.actor.compiled import CompiledPolicy, modal_filter_thin_compiled
-from po4ao.common.service.cpu import native_bf16
 from po4ao.actor.controllers import PO4AOController
 from po4ao.actor.fastpolicy import FastPolicy, modal_filter_thin
 from po4ao.actor.inference import InferencePath, choose
 from po4ao.actor.options import ActorOptions
-from po4ao.common.control.networks import Policy, make_arch, modal_projection, policy_tensors
+from po4ao.common.control.networks import (
+    Policy,
+    make_arch,
+    modal_projection,
+    policy_tensors,
+)
 from po4ao.common.geometry import DMGeometry
-
+from po4ao.common.service.cpu import native_bf16
 
 TOL = 1e-5
 BF16_TOL = 5e-2

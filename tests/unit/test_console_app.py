@@ -13,7 +13,11 @@ from fastapi.testclient import TestClient
 from PIL import Image
 
 from po4ao.actor.options import CONTROLLERS
-from po4ao.common.transport.control_link import ControlClient, ControlRefused, ControlServer
+from po4ao.common.transport.control_link import (
+    ControlClient,
+    ControlRefused,
+    ControlServer,
+)
 from po4ao.common.transport.fakebus import FakeBus, FakeNetwork
 from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.messages import Science, encode

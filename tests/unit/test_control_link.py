@@ -15,7 +15,13 @@ import pytest
 
 from po4ao.common.config import BusConfig
 from po4ao.common.transport import messages as M
-from po4ao.common.transport.control_link import ACTIONS, CONTROL_REASONS, ControlClient, ControlRefused, ControlServer
+from po4ao.common.transport.control_link import (
+    ACTIONS,
+    CONTROL_REASONS,
+    ControlClient,
+    ControlRefused,
+    ControlServer,
+)
 from po4ao.common.transport.fakebus import FakeBus, FakeNetwork
 from po4ao.common.transport.keys import Keys
 

@@ -18,7 +18,12 @@ from po4ao.actor.controllers import PO4AOController
 from po4ao.actor.cuda_graph import CudaGraphPolicy
 from po4ao.actor.fastpolicy import FastPolicy, PackedPolicy
 from po4ao.actor.inference import choose
-from po4ao.common.control.networks import Policy, make_arch, modal_projection, policy_tensors
+from po4ao.common.control.networks import (
+    Policy,
+    make_arch,
+    modal_projection,
+    policy_tensors,
+)
 from po4ao.common.geometry import DMGeometry
 
 TOL = 1e-5

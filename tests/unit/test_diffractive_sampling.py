@@ -14,7 +14,12 @@ import pytest
 from po4ao.common import config
 from po4ao.common.config import ConfigError
 from po4ao.plant.sim.atmosphere import r0_at
-from po4ao.plant.sim.pyramid import KOLMOGOROV_HALO, MAX_HALO_OUTSIDE, field_oversampling, halo_outside
+from po4ao.plant.sim.pyramid import (
+    KOLMOGOROV_HALO,
+    MAX_HALO_OUTSIDE,
+    field_oversampling,
+    halo_outside,
+)
 from po4ao.plant.sim.system import AOSystem
 from po4ao.plant.stepper import SystemStepper
 

@@ -9,9 +9,15 @@ import time
 
 import pytest
 
-from po4ao.common.transport.bus_types import BusLike, Sample, check_key_expr, includes, intersects
-from po4ao.common.service.cli import add_bus_args, bus_config_from_args
 from po4ao.common.config import BusConfig
+from po4ao.common.service.cli import add_bus_args, bus_config_from_args
+from po4ao.common.transport.bus_types import (
+    BusLike,
+    Sample,
+    check_key_expr,
+    includes,
+    intersects,
+)
 from po4ao.common.transport.fakebus import FakeBus, FakeNetwork
 
 

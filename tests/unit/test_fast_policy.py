@@ -16,8 +16,13 @@ from po4ao.actor.controllers import PO4AOController
 from po4ao.actor.episodes import EpisodeRunner
 from po4ao.actor.fastpolicy import FastPolicy
 from po4ao.common import config
+from po4ao.common.control.networks import (
+    Policy,
+    make_arch,
+    modal_projection,
+    policy_tensors,
+)
 from po4ao.common.geometry import DMGeometry
-from po4ao.common.control.networks import Policy, make_arch, modal_projection, policy_tensors
 from po4ao.common.transport import messages as m
 
 TOL = 1e-5

@@ -6,7 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from po4ao.common.transport.frame_codec import MAX_LAYOUTS, CmdWriter, FrameReader, ObsWriter
+from po4ao.common.transport.frame_codec import (
+    MAX_LAYOUTS,
+    CmdWriter,
+    FrameReader,
+    ObsWriter,
+)
 from po4ao.common.transport.messages import Cmd, MessageError, Obs, decode, encode
 
 N_ACT, LOOP, SESSION = 241, "run-abc", "0123456789abcdef0123456789abcdef"
@@ -124,8 +129,8 @@ def test_reader_accepts_and_rejects_exactly_what_decode_does(cls):
     r.decode(payload)  # learns the layout
     accepted = 0
     for m in _mutants(payload, rng, 3000):
-        want, ref = _outcome(lambda: decode(m, cls, loop=LOOP, n_act=N_ACT))
-        got, msg = _outcome(lambda: r.decode(m))
+        want, ref = _outcome(lambda m=m: decode(m, cls, loop=LOOP, n_act=N_ACT))
+        got, msg = _outcome(lambda m=m: r.decode(m))
         assert got == want, (got, want)
         if want == "ok":
             accepted += 1

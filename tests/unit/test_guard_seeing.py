@@ -9,7 +9,12 @@ import numpy as np
 
 from po4ao.actor.episodes import EpisodeRunner
 from po4ao.common import config
-from po4ao.common.control.networks import Policy, make_arch, modal_projection, policy_tensors
+from po4ao.common.control.networks import (
+    Policy,
+    make_arch,
+    modal_projection,
+    policy_tensors,
+)
 from po4ao.common.transport import messages as m
 
 N = 5

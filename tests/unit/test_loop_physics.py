@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from po4ao.common import config
-from po4ao.plant.stepper import SystemStepper
 from po4ao.plant.sim.system import AOSystem
+from po4ao.plant.stepper import SystemStepper
 
 NO_TURBULENCE = ("atmosphere.seeing_arcsec=1e-12", "wfs.noise=false")  # r0 ~ 1e11 m: OPD ~ 1e-17 m
 

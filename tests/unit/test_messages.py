@@ -10,11 +10,22 @@ import msgpack
 import numpy as np
 import pytest
 
-from po4ao.common.transport import messages as M
 from po4ao.common.geometry import DMGeometry
+from po4ao.common.transport import messages as M
 from po4ao.common.transport.messages import (
-    REASONS, Calibration, Cmd, ControlReply, ControlRequest, MessageError, Obs, PolicyWeights, ReplayChunk, Science, Status,
-    decode, encode,
+    REASONS,
+    Calibration,
+    Cmd,
+    ControlReply,
+    ControlRequest,
+    MessageError,
+    Obs,
+    PolicyWeights,
+    ReplayChunk,
+    Science,
+    Status,
+    decode,
+    encode,
 )
 
 LOOP = "papyrus"

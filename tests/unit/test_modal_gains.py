@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 from scipy.signal import lfilter
 
+from po4ao.actor.build import make_runner
 from po4ao.actor.modal_gains import ModalGainsRunner
-from po4ao.actor.runner import IntegratorRunner, Runner, make_runner
+from po4ao.actor.runner import IntegratorRunner, Runner
 from po4ao.common import config
 from po4ao.common.control import modal_gains as mg
 from po4ao.common.transport.messages import Obs

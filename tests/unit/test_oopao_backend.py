@@ -18,10 +18,12 @@ from po4ao.common import config as config_mod  # noqa: E402
 from po4ao.common.config import BusConfig  # noqa: E402
 from po4ao.common.transport.fakebus import FakeBus, FakeNetwork  # noqa: E402
 from po4ao.common.transport.keys import Keys  # noqa: E402
-from po4ao.common.transport.messages import Calibration as CalibrationMsg, Cmd, Obs, decode, encode  # noqa: E402
+from po4ao.common.transport.messages import Calibration as CalibrationMsg  # noqa: E402
+from po4ao.common.transport.messages import Cmd, Obs, decode, encode
+from po4ao.plant.backends import build_system  # noqa: E402
 from po4ao.plant.oopao import OOPAOSystem, config_for, geometry_of  # noqa: E402
 from po4ao.plant.options import PlantOptions  # noqa: E402
-from po4ao.plant.service import PlantService, build_system  # noqa: E402
+from po4ao.plant.service import PlantService  # noqa: E402
 from po4ao.plant.sim.dm import DeformableMirror  # noqa: E402
 from po4ao.plant.stepper import SystemStepper, run_standalone  # noqa: E402
 

@@ -22,7 +22,7 @@ import pytest
 
 pytest.importorskip("OOPAO", reason="the cross-check runs the OOPAO backend: pip install 'po4ao[oopao]'")
 
-from po4ao.plant.service import build_system  # noqa: E402
+from po4ao.plant.backends import build_system  # noqa: E402
 from po4ao.plant.stepper import run_standalone  # noqa: E402
 
 BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"

@@ -11,7 +11,12 @@ import pytest
 
 from po4ao.actor.options import ActorOptions
 from po4ao.common.config import field_docs
-from po4ao.common.service.options import add_options, build_parser, options_from_args, to_argv
+from po4ao.common.service.options import (
+    add_options,
+    build_parser,
+    options_from_args,
+    to_argv,
+)
 from po4ao.compose.run import RunOptions
 from po4ao.learner.options import LearnerOptions
 from po4ao.plant.options import PlantOptions

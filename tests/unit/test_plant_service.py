@@ -26,11 +26,19 @@ import h5py
 import numpy as np
 import pytest
 
+from po4ao.common import telemetry as telemetry_mod
 from po4ao.common.config import BusConfig
 from po4ao.common.transport.fakebus import FakeBus, FakeNetwork
 from po4ao.common.transport.keys import Keys
-from po4ao.common import telemetry as telemetry_mod
-from po4ao.common.transport.messages import APPLIED_SOURCES, Cmd, Obs, OpticalGains, Status, decode, encode
+from po4ao.common.transport.messages import (
+    APPLIED_SOURCES,
+    Cmd,
+    Obs,
+    OpticalGains,
+    Status,
+    decode,
+    encode,
+)
 from po4ao.plant.injection import DropInjector
 from po4ao.plant.options import PlantOptions
 from po4ao.plant.service import PlantService

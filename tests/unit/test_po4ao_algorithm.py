@@ -8,10 +8,17 @@ import torch
 
 from po4ao.actor.episodes import EpisodeRunner
 from po4ao.common import config
+from po4ao.common.control.networks import (
+    Policy,
+    load_policy,
+    make_arch,
+    modal_filter,
+    modal_projection,
+    policy_tensors,
+)
 from po4ao.common.transport import messages as m
 from po4ao.common.transport.fakebus import FakeBus, FakeNetwork
 from po4ao.common.transport.keys import Keys
-from po4ao.common.control.networks import Policy, load_policy, make_arch, modal_filter, modal_projection, policy_tensors
 from po4ao.learner.replay import Replay
 from po4ao.learner.training import Trainer
 

@@ -14,7 +14,12 @@ import torch
 
 from po4ao.actor.episodes import FULL_STROKE, EpisodeRunner
 from po4ao.common import config
-from po4ao.common.control.networks import Policy, modal_projection, policy_tensors, to_grid
+from po4ao.common.control.networks import (
+    Policy,
+    modal_projection,
+    policy_tensors,
+    to_grid,
+)
 from po4ao.common.transport import messages as m
 from po4ao.common.transport.messages import FLAG_POLICY
 from po4ao.learner.training import Trainer
@@ -315,7 +320,7 @@ def _plain_rollout_loss(t: Trainer, state: torch.Tensor) -> torch.Tensor:
     k, n, B = t.hp.history, N, state.shape[0]
     rows = state.permute(0, 2, 3, 1).reshape(B, n * n, 2 * k)
     loss = state.new_zeros(())
-    for h in range(t.hp.horizon):
+    for _ in range(t.hp.horizon):
         s = rows.view(B, n, n, 2 * k).permute(0, 3, 1, 2)
         a = t.policy(s)
         o_next = t.dynamics(s, a).mean(0)

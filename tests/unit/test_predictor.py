@@ -10,7 +10,13 @@ from po4ao.actor.predictive import PredictiveRunner
 from po4ao.actor.runner import IntegratorRunner, Runner
 from po4ao.actor.switching import SwitchingRunner
 from po4ao.common import config
-from po4ao.common.control.predictor import LagVector, PseudoOpenLoop, fit_predictor, modal_loop_radius, pol_loop_radius
+from po4ao.common.control.predictor import (
+    LagVector,
+    PseudoOpenLoop,
+    fit_predictor,
+    modal_loop_radius,
+    pol_loop_radius,
+)
 from po4ao.common.transport import messages as msg
 from po4ao.plant.stepper import SystemStepper
 

@@ -15,7 +15,13 @@ from po4ao.common.config import BusConfig
 from po4ao.common.transport import messages as m
 from po4ao.common.transport.fakebus import FakeBus, FakeNetwork
 from po4ao.common.transport.keys import Keys
-from po4ao.common.transport.messages import FLAG_HELD, FLAG_INTEGRATOR, FLAG_MISSING, FLAG_POLICY, FLAG_SAFE
+from po4ao.common.transport.messages import (
+    FLAG_HELD,
+    FLAG_INTEGRATOR,
+    FLAG_MISSING,
+    FLAG_POLICY,
+    FLAG_SAFE,
+)
 from po4ao.learner.replay import GOOD_FLAGS, Replay, state_from_rows, valid_starts
 
 N = 4

@@ -5,7 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from po4ao.common.rerun_log import ColumnBuffer, Fleet, Recorder, RerunTarget, entity_rows, merge, parse_target
+from po4ao.common.rerun_log import (
+    ColumnBuffer,
+    Fleet,
+    Recorder,
+    RerunTarget,
+    entity_rows,
+    merge,
+    parse_target,
+)
 
 
 @pytest.mark.parametrize("values, error", [

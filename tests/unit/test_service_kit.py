@@ -11,16 +11,16 @@ import time
 import numpy as np
 import pytest
 
-from po4ao.common import config as config_mod
-from po4ao.common.transport import messages as m
-from po4ao.common.service.affinity import AffinityError, available_cpus, pin_to_cpu
-from po4ao.common.config import BusConfig
-from po4ao.common.transport.fakebus import FakeBus, FakeNetwork
-from po4ao.common.control.integrator import integrator_step
-from po4ao.common.transport.keys import Keys
-from po4ao.common.service.latency import LatencyRing
 from po4ao.actor.options import ActorOptions
+from po4ao.common import config as config_mod
+from po4ao.common.config import BusConfig
+from po4ao.common.control.integrator import integrator_step
+from po4ao.common.service.affinity import AffinityError, available_cpus, pin_to_cpu
 from po4ao.common.service.counting import Counters, Rejections, merged, rejections
+from po4ao.common.service.latency import LatencyRing
+from po4ao.common.transport import messages as m
+from po4ao.common.transport.fakebus import FakeBus, FakeNetwork
+from po4ao.common.transport.keys import Keys
 from po4ao.learner.options import LearnerOptions
 from po4ao.learner.service import LearnerService
 
@@ -371,7 +371,12 @@ def test_every_obs_of_a_burst_is_answered_or_counted_skipped_even_when_the_ring_
 
 def test_actor_po4ao_swaps_weights_at_episode_boundaries_and_ships_replay():
     from po4ao.actor.service import ActorService
-    from po4ao.common.control.networks import Policy, make_arch, modal_projection, policy_tensors
+    from po4ao.common.control.networks import (
+        Policy,
+        make_arch,
+        modal_projection,
+        policy_tensors,
+    )
 
     net = FakeNetwork()
     cal = _calibration()
@@ -400,7 +405,7 @@ def test_actor_po4ao_swaps_weights_at_episode_boundaries_and_ships_replay():
                 policy_pub.put(weights(1))
                 policy_pub.put(weights(3, {**arch, "filters": 16}))  # another architecture: refused
                 pc = svc.policy.counters
-                _until(lambda: pc.weights_built + pc.weights_refused == 2)  # on the builder thread, off the loop
+                _until(lambda pc=pc: pc.weights_built + pc.weights_refused == 2)  # on the builder thread, off the loop
             plant.obs(f, np.full(n, 1e-3, np.float32))
             c = plant.cmd()
             versions.append((c.policy_version, c.controller))
@@ -431,7 +436,12 @@ def test_an_actor_that_starts_while_a_policy_exists_resumes_on_it():
     after the one the policy was trained on, the integrator until the history is full (k + 1
     frames), then the policy; the first command starts from the DM's command."""
     from po4ao.actor.service import ActorService
-    from po4ao.common.control.networks import Policy, make_arch, modal_projection, policy_tensors
+    from po4ao.common.control.networks import (
+        Policy,
+        make_arch,
+        modal_projection,
+        policy_tensors,
+    )
     from po4ao.common.transport.policy_link import PolicyPublisher
 
     net = FakeNetwork()
@@ -553,7 +563,12 @@ def test_the_learners_recovery_and_version_numbering_keep_working_when_the_actor
     (the gap from seq 3, the trailing loss from the actor's ReplayHead) and, restarted without a
     checkpoint, numbers its first version after the one the actor holds (its PolicyClient's answer)."""
     from po4ao.actor.service import ActorService
-    from po4ao.common.control.networks import Policy, make_arch, modal_projection, policy_tensors
+    from po4ao.common.control.networks import (
+        Policy,
+        make_arch,
+        modal_projection,
+        policy_tensors,
+    )
 
     net = FakeNetwork()
     cal = _calibration()
