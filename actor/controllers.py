@@ -16,7 +16,7 @@ preallocated buffers; the fallback where the kernel is not built) and the refere
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -208,15 +208,16 @@ class PO4AOController:
         v_t - leak c_(t-1) into `expected` and the history. False if a_t is not finite (then only
         o_t went in). a_t: `last_action()` [command units, float32 (n_act,) each]."""
         assert self.policy is not None and self.fused
-        return self._fast.step(obs, c_prev, leak, v_out, expected)
+        return cast("CompiledPolicy | CudaGraphPolicy", self._fast).step(obs, c_prev, leak, v_out, expected)
 
     def last_action(self) -> np.ndarray:
         """a_t of the last step_command (an internal buffer) [command units]."""
         assert self.fused
-        return self._fast.last_action()
+        return cast("CompiledPolicy | CudaGraphPolicy", self._fast).last_action()
 
     def reference_step(self) -> np.ndarray:
         """The reference path: Policy.forward on the whole scaled state [command units]."""
+        assert self.policy is not None, "no policy loaded"
         with torch.inference_mode():
             k = self.k
             state = self._state if self._fast is None else self._fast.history_state()

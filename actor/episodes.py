@@ -152,6 +152,10 @@ class EpisodeRunner:
         self._sigma = self.noise_sigma(0)
 
     # -- state ---------------------------------------------------------------------------------------
+    def describe_inference(self) -> str:
+        """PO4AO's inference path and why, e.g. "compiled C++ (fp32, ...), modal filter dense 241x241"."""
+        return self.po4ao.describe(int(np.shape(self.modal_q)[1]))
+
     @property
     def phase(self) -> str:
         return "warmup" if self.warmup_start <= self.episode < self.warmup_end else "policy"
@@ -290,10 +294,10 @@ class EpisodeRunner:
                 a, answer = self.integrator.step(o), FLAG_INTEGRATOR
             else:
                 if self.state_hook is not None:
-                    self._feed_hook(obs.frame, a)
+                    self._feed_hook(self.state_hook, obs.frame, a)
                 if self.reference_power is not None:
-                    self._guard(o)
-                if self._dither:
+                    self._guard(o, self.reference_power)
+                if self._dither_rng is not None:  # po4ao.dither > 0
                     d = self._dither * self._dither_rng.standard_normal(self.n_act)
                     a = a + self.modal_q @ (self.modal_q.T @ d)  # projected on the controlled modes
                     self.dither_frames += 1
@@ -320,7 +324,7 @@ class EpisodeRunner:
     def _answered_by_policy(self, obs: Obs, o: np.ndarray) -> np.ndarray:
         """The tail of a frame the compiled path answered (v_t and the history done in the kernel)."""
         if self.reference_power is not None:
-            self._guard(o)
+            self._guard(o, self.reference_power)
         self._expected_in = True
         self.dm.answered(FLAG_POLICY)
         self.answered_by, self.answered_version = self.po4ao.name, self.po4ao.version
@@ -330,17 +334,17 @@ class EpisodeRunner:
         """Obs t received but not answered (a newer one was waiting): into the history, no command."""
         self._arrive(obs)
 
-    def _feed_hook(self, frame: int, a: np.ndarray) -> None:
+    def _feed_hook(self, hook: StateHook, frame: int, a: np.ndarray) -> None:
         k = self.k
         s = self.po4ao.history_state().reshape(2 * k, -1)[:, self.po4ao.index].numpy()
-        self.state_hook(frame, s[:k].copy(), s[k:].copy(), np.array(a))
+        hook(frame, s[:k].copy(), s[k:].copy(), np.array(a))
 
-    def _guard(self, obs: np.ndarray) -> None:
+    def _guard(self, obs: np.ndarray, reference: float) -> None:
         power = float(obs @ obs) / self.n_act
-        self._over = self._over + 1 if power > self.hp.guard_factor * self.reference_power else 0
+        self._over = self._over + 1 if power > self.hp.guard_factor * reference else 0
         if self._over >= self.hp.guard_frames:
             self._trip_guard(f"observation power {power:.3g} above {self.hp.guard_factor:g} x the reference "
-                             f"{self.reference_power:.3g} for {self._over} frames")
+                             f"{reference:.3g} for {self._over} frames")
 
     def _trip_guard(self, reason: str) -> None:
         """The integrator for the rest of the episode; the policy waits for weights trained on this episode."""

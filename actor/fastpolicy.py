@@ -324,6 +324,7 @@ class FastPolicy:
 
     def _compute_history_part(self, obs_start: int) -> None:
         p = self.packed
+        assert p is not None  # load() came first
         self._H.copy_(p.b1.expand_as(self._H))
         self._accumulate(p.w_obs, self._ring_obs, self._head_obs, obs_start, self.k - 1)
         self._accumulate(p.w_act, self._ring_act, self._head_act, 0, self.k)

@@ -14,8 +14,15 @@ from dataclasses import dataclass
 from po4ao.common.service.cpu import native_bf16
 
 from . import kernels
-from .cuda_graph import cuda_device_name
-from .options import DEVICES, INFERENCE, PRECISIONS  # defined where --help is, without torch
+
+# Imported by the actor's options (their --help and check), so this module does not import torch:
+# the CUDA path's module is imported when a CUDA device is asked for.
+INFERENCE = ("auto", "compiled", "python", "reference")
+"""Values of --inference."""
+PRECISIONS = ("auto", "fp32", "bf16")
+"""Values of --precision."""
+DEVICES = ("cpu", "cuda")
+"""Values of --device."""
 
 
 @dataclass(frozen=True)
@@ -44,6 +51,8 @@ def choose(inference: str = "auto", precision: str = "auto", device: str = "cpu"
         raise ValueError(f"unknown inference {inference!r} / precision {precision!r} / device {device!r}")
     cpu_why = ""
     if device == "cuda":
+        from .cuda_graph import cuda_device_name
+
         gpu = cuda_device_name()
         if not gpu:
             cpu_why = "no CUDA device visible to torch: the CPU path"

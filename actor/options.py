@@ -5,14 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .inference import DEVICES, INFERENCE, PRECISIONS, choose
+
 CONTROLLERS = ("po4ao", "integrator", "modal-gains", "predictive")
 """Values of --controller."""
-INFERENCE = ("auto", "compiled", "python", "reference")
-"""Values of --inference (po4ao.actor.inference)."""
-PRECISIONS = ("auto", "fp32", "bf16")
-"""Values of --precision."""
-DEVICES = ("cpu", "cuda")
-"""Values of --device."""
 SPIN_WAIT = ("auto", "on", "off")
 """Values of --spin-wait."""
 
@@ -52,3 +48,5 @@ class ActorOptions:
             raise ValueError(f"--spin-wait must be one of {SPIN_WAIT}")
         if self.wait_plant < 0 or self.wait_learner < 0:
             raise ValueError("--wait-plant and --wait-learner must be >= 0")
+        if self.controller == "po4ao":
+            choose(self.inference, self.precision, self.device)  # bf16 on a CPU without it: a ValueError

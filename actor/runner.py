@@ -33,18 +33,29 @@ class Runner(Protocol):
     receives goes through it, in frame order: `step` for the one answered, `observe` for one
     received but skipped; both follow the DM (`po4ao.actor.rows`): v_t from Obs.applied_command."""
 
-    episode: int
-    """The open episode's number [-]."""
-    guard_events: int
-    """Times the divergence guard handed the loop to the integrator [-]."""
-    guard_reason: str
-    """Why the guard last fired ('' before)."""
-    suspended_version: int
-    """The policy version the guard keeps out of the loop (0: none) [-]."""
-    answered_by: str
-    """The law that answered the last step (the Cmd's `controller`)."""
-    answered_version: int
-    """The policy version that answered the last step (0: none; the Cmd's `policy_version`) [-]."""
+    @property
+    def episode(self) -> int:
+        """The open episode's number [-]."""
+
+    @property
+    def guard_events(self) -> int:
+        """Times the divergence guard handed the loop to the integrator [-]."""
+
+    @property
+    def guard_reason(self) -> str:
+        """Why the guard last fired ('' before)."""
+
+    @property
+    def suspended_version(self) -> int:
+        """The policy version the guard keeps out of the loop (0: none) [-]."""
+
+    @property
+    def answered_by(self) -> str:
+        """The law that answered the last step (the Cmd's `controller`)."""
+
+    @property
+    def answered_version(self) -> int:
+        """The policy version that answered the last step (0: none; the Cmd's `policy_version`) [-]."""
 
     @property
     def phase(self) -> str:
@@ -108,6 +119,9 @@ class NoLearning:
     baselines): no replay, no policy; the last row is missing at stop (no Obs will say what the DM
     did); an episode boundary every `episode_frames` answered frames. Needs `self.dm` (a DMFollower)
     and `self._in_episode` (answered frames of the open episode)."""
+
+    dm: DMFollower
+    _in_episode: int
 
     def take_finished(self) -> None:
         return None

@@ -96,10 +96,7 @@ class ActorService:
         if self.learning and runner_factory is None:
             from .inference import choose  # torch: only for the learned controller
 
-            try:
-                path = choose(opts.inference, opts.precision, opts.device)
-            except ValueError as exc:  # a path the host cannot serve (bf16 without native bf16, ...)
-                raise OptionError(str(exc)) from None
+            path = choose(opts.inference, opts.precision, opts.device)
         self._path = path
         self._make_runner = runner_factory or functools.partial(make_runner, opts.controller, path=path)
         self.inference_path = "none"
@@ -107,7 +104,7 @@ class ActorService:
         self.placement = placement or {}
         self.counters = ActorCounters()
         self.replay = ReplaySender(bus, keys, logger=log)
-        self.policy = PolicyClient(bus, keys, build=lambda arch, tensors: self.runner.build_policy(arch, tensors), logger=log)
+        self.policy = PolicyClient(bus, keys, build=self._build_policy, logger=log)
         self.frame_log = FrameLog(recorder or Recorder("actor", None), cfg.po4ao.episode_frames)
         self.latency = LatencyRing(LATENCY_RING)
         self.step_time = LatencyRing(LATENCY_RING)
@@ -165,10 +162,21 @@ class ActorService:
         self.commands = CommandOut(self.keys, self.bus.zid, self.n_act, self.counters)
         log.info("actor ready: loop %r, controller %s, %d actuators, %d controlled modes, %.0f Hz, delay %d frames",
                  self.keys.loop_name, self.opts.controller, self.n_act, cal.n_controlled, cal.loop_hz, cal.delay_frames)
-        po4ao = getattr(first, "po4ao", None)
-        if po4ao is not None:
-            self.inference_path = po4ao.describe(int(np.shape(first.modal_q)[1]))
+        describe = getattr(first, "describe_inference", None)  # PO4AO's runner
+        if describe is not None:
+            self.inference_path = describe()
             log.info("inference: %s", self.inference_path)
+
+    def _build_policy(self, arch: dict[str, Any], tensors: dict[str, np.ndarray]) -> Any | None:
+        """Weights -> a policy (the policy link's builder thread): the runner's, once there is one."""
+        return self.runner.build_policy(arch, tensors) if self.runner is not None else None
+
+    @property
+    def _loop(self) -> tuple[SwitchingRunner, ObsGate]:
+        """The runner and the Obs gate, once set up (every step of the frame loop comes after `_set_up`)."""
+        if self.runner is None or self.gate is None:
+            raise RuntimeError("the actor is not set up: no calibration yet")
+        return self.runner, self.gate
 
     def _build_runner(self, controller: str, *, mask: np.ndarray, basis: np.ndarray, n_controlled: int) -> Runner:
         """A runner the operator switches to (on the switching runner's builder thread)."""
@@ -235,7 +243,8 @@ class ActorService:
 
     # -- the frame loop ---------------------------------------------------------------------------
     def _answer_frames(self, obs_sub, cmd_pub) -> None:
-        runner, gate, commands, c, policy, rr = self.runner, self.gate, self.commands, self.counters, self.policy, self.frame_log
+        (runner, gate), commands, c, policy, rr = self._loop, self.commands, self.counters, self.policy, self.frame_log
+        assert commands is not None  # set up with the gate
         offer, lat_add, step_add, clock = runner.offer_policy, self.latency.add, self.step_time.add, time.perf_counter_ns
         period_ns, limit, rr_on = self._period_ns, self.opts.frames, rr.enabled
         lockstep_training = self.learning and self.cfg.po4ao.cycles_per_episode > 0
@@ -315,15 +324,16 @@ class ActorService:
 
     def _take_optical_gains(self, sub) -> None:
         """The plant's optical-gain measurements that came, for the runners that compensate for them."""
+        runner, gate = self._loop
         while (sample := sub.try_recv()) is not None:
-            msg = self.gate.accept_optical_gains(sample.payload, self.n_controlled)
+            msg = gate.accept_optical_gains(sample.payload, self.n_controlled)
             if msg is not None:
-                self.runner.offer_optical_gains(msg.frame, np.array(msg.gains, dtype=np.float64))
+                runner.offer_optical_gains(msg.frame, np.array(msg.gains, dtype=np.float64))
 
     def _await_training(self, obs, episode: int) -> None:
         """Lockstep training: before Obs t is answered, take weights in until the runner has a policy
         trained on `episode`, a stop, or po4ao.sync_timeout_s (then the policy it has answers; logged)."""
-        c, runner, policy = self.counters, self.runner, self.policy
+        c, (runner, _), policy = self.counters, self._loop, self.policy
         t0 = time.monotonic()
         deadline = t0 + self.cfg.po4ao.sync_timeout_s
         self.state = "waiting_learner"
@@ -356,32 +366,37 @@ class ActorService:
         removal after the Cmd put before it, and the plant applies a Cmd only from a session whose token
         it still saw when the Cmd arrived: leaving at once can lose the last command."""
         end = time.monotonic() + LINGER_S
-        while self.gate.plant_zids and not self.stop.is_set() and (left := end - time.monotonic()) > 0:
+        while self._loop[1].plant_zids and not self.stop.is_set() and (left := end - time.monotonic()) > 0:
             if obs_sub.recv(timeout_s=min(left, 0.05)) is not None:
                 return
 
     def _ship_finished(self) -> int:
         n = 0
-        while (chunk := self.runner.take_finished()) is not None:
+        runner = self._loop[0]
+        while (chunk := runner.take_finished()) is not None:
             self.replay.ship(chunk)
             n += 1
         return n
 
     def _log_switch(self) -> None:
-        frame, episode, was, now = self.runner.last_switch
+        runner = self._loop[0]
+        if runner.last_switch is None:
+            return
+        frame, episode, was, now = runner.last_switch
         log.info("controller switch at frame %d, episode %d: %s -> %s (switches: %d)", frame, episode, was, now,
-                 self.runner.switches)
+                 runner.switches)
 
     def _log_guard(self, frame: int) -> None:
         # the guard that fired is the one of the runner in the loop: its episodes in its numbering
-        r = self.runner.runner(self.runner.in_loop) or self.runner
-        if self.runner.in_loop == "po4ao":
+        switching = self._loop[0]
+        r: Runner = switching.runner(switching.in_loop) or switching
+        if switching.in_loop == "po4ao":
             log.warning("divergence guard at frame %d: %s; the integrator runs the rest of episode %d and policy "
                         "version %d stays out of the loop until a newer one trained on episode %d arrives (guard events: %d)",
                         frame, r.guard_reason, r.episode, r.suspended_version, r.episode, r.guard_events)
         else:
             log.warning("divergence guard at frame %d: %s; the integrator runs the rest of episode %d, %s answers "
-                        "again from the next (guard events: %d)", frame, r.guard_reason, r.episode, self.runner.in_loop,
+                        "again from the next (guard events: %d)", frame, r.guard_reason, r.episode, switching.in_loop,
                         r.guard_events)
 
     # -- status -----------------------------------------------------------------------------------

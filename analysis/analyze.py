@@ -216,9 +216,9 @@ def analyze(telemetry: Mapping[str, str | Path | Telemetry], out_dir: str | Path
         setup.update(n_actuators=int(law0.mask.sum()), n_fully_illuminated=law0.n,
                      actuators=law0.actuators.tolist(), actuator=actuator)
     control = {k: cl.summary(laws[k], wlaws.get(k)) for k in laws}
-    np.savez_compressed(out / "control_law.npz",
-                        **{f"C_{k}": law.C for k, law in laws.items()},
-                        **{f"C{w.lags}_{k}": w.C for k, w in wlaws.items() if w is not laws.get(k)},
+    np.savez_compressed(out / "control_law.npz",  # numpy's stubs type **kwds as allow_pickle's bool:
+                        **{f"C_{k}": law.C for k, law in laws.items()},  # type: ignore[arg-type]
+                        **{f"C{w.lags}_{k}": w.C for k, w in wlaws.items() if w is not laws.get(k)},  # type: ignore[arg-type]
                         actuators=next(iter(laws.values())).actuators if laws else np.zeros(0, int),
                         mask=next(iter(laws.values())).mask if laws else np.zeros((0, 0), bool))
 

@@ -24,10 +24,11 @@ control" (PO4AO on PAPYRUS at OHP), table 3.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,7 +38,7 @@ from matplotlib.figure import Figure
 
 from po4ao.common import config as config_mod
 from po4ao.common import metrics
-from po4ao.plant.optical_gains import MODE_GROUPS
+from po4ao.common.metrics import MODE_GROUPS
 
 from . import figures
 from .compare import best_of, is_integrator, is_linear, jsonable
@@ -113,7 +114,7 @@ class RunResult:
     """The run folder, relative to the bench folder."""
 
 
-def frames_to_beat(starts: Sequence[int], residuals: Sequence[float], threshold: float | Sequence[float]) -> int | None:
+def frames_to_beat(starts: Sequence[int] | Sequence[float], residuals: Sequence[float], threshold: float | Sequence[float]) -> int | None:
     """The first frame from which a per-episode residual stays below `threshold` to the end.
 
     Parameters
@@ -315,8 +316,9 @@ def write_bench(bench_dir: str | Path, runs: Sequence[RunResult], meta: Mapping[
     tables = bench_tables(runs, controllers)
     written: dict[str, str] = {}
     failed: dict[str, str] = {}
-    jobs = [(f"modes-{name}.png", lambda p, t=t: modes_figure(t, p)) for name, t in tables.items()]
-    jobs.append(("summary.png", lambda p: summary_figure(tables, p)))
+    jobs: list[tuple[str, Callable[[Path], Any]]] = [
+        (f"modes-{name}.png", functools.partial(modes_figure, t)) for name, t in tables.items()]
+    jobs.append(("summary.png", functools.partial(summary_figure, tables)))
     for name, draw in jobs:
         try:
             draw(bench_dir / FIGURES_DIR / name)

@@ -44,10 +44,19 @@ def is_linear(label: str) -> bool:
     return is_integrator(label) or label in LINEAR_CONTROLLERS
 
 
+def _get(d: Mapping[str, Any] | None, key: str) -> Any:
+    """d[key], or None without d."""
+    return d[key] if d else None
+
+
+def _squared(x: float | None) -> float | None:
+    return None if x is None else x ** 2
+
+
 def best_of(residual_nm: Mapping[str, float | None], which: Callable[[str], bool]) -> str | None:
     """The label with the lowest residual among those `which` accepts (None: no such label with a residual)."""
     found = {k: r for k, r in residual_nm.items() if which(k) and r is not None and math.isfinite(r)}
-    return min(found, key=found.get) if found else None
+    return min(found, key=lambda k: found[k]) if found else None
 
 
 def table_order(runs: dict[str, Telemetry], reference: str, candidate: str) -> dict[str, Telemetry]:
@@ -155,9 +164,9 @@ def compare(telemetry: Mapping[str, str | Path | Telemetry], reference: str = "i
         "controllers": per,
         "oracle_nm_rms": oracle,
         "open_loop_nm_rms": base["open_loop_nm_rms"],
-        "strehl_ratio": ratio(cand and cand["strehl_1450"], ref and ref["strehl_1450"]),
-        "relative_peak_intensity": ratio(ref and ref["peak_intensity"], cand and cand["peak_intensity"]),
-        "variance_ratio": ratio(cand and cand["residual_nm_rms"] ** 2, ref and ref["residual_nm_rms"] ** 2),
+        "strehl_ratio": ratio(_get(cand, "strehl_1450"), _get(ref, "strehl_1450")),
+        "relative_peak_intensity": ratio(_get(ref, "peak_intensity"), _get(cand, "peak_intensity")),
+        "variance_ratio": ratio(_squared(_get(cand, "residual_nm_rms")), _squared(_get(ref, "residual_nm_rms"))),
         "gap_closed": metrics.gap_closed(cand["residual_nm_rms"], ref["residual_nm_rms"], oracle) if cand and ref else None,
         "best_integrator": best,
         "gap_closed_vs_best": (metrics.gap_closed(cand["residual_nm_rms"], per[best]["residual_nm_rms"], oracle)

@@ -231,7 +231,7 @@ def solve(X: np.ndarray, Y: np.ndarray, rcond: float = DEFAULT_RCOND, solver: st
 
 def _power_max(G: np.ndarray, iters: int = 50) -> float:
     """Largest eigenvalue of a symmetric positive semi-definite matrix (power iteration)."""
-    v = np.random.default_rng(0).standard_normal(G.shape[0])
+    v = np.random.default_rng(0).standard_normal((G.shape[0],))
     lam = 0.0
     for _ in range(iters):
         w = G @ v
@@ -436,7 +436,7 @@ def fit_all(runs: dict[str, Any], *, lags: int = DEFAULT_LAGS, weight_lags: int 
     for label, t in runs.items():
         try:
             a = read_arrays(t)
-            kw = dict(samples=samples, interior_depth=interior_depth, rcond=rcond, solver=solver, arrays=a)
+            kw: dict[str, Any] = dict(samples=samples, interior_depth=interior_depth, rcond=rcond, solver=solver, arrays=a)
             laws[label] = from_telemetry(t, lags=lags, **kw)
             wlaws[label] = laws[label] if wl == lags else from_telemetry(t, lags=wl, **kw)
         except (KeyError, ValueError, np.linalg.LinAlgError) as exc:

@@ -46,7 +46,7 @@ def _positive(x: Sequence[float] | np.ndarray) -> np.ndarray:
     return np.where(x > 0, x, np.nan)
 
 
-def _log_y(ax: Any, *curves: np.ndarray) -> None:
+def _log_y(ax: Any, *curves: Sequence[float] | np.ndarray) -> None:
     """Log y axis when any of `curves` has a positive value (an all-zero curve stays on a linear axis)."""
     if any(np.any(np.asarray(c, float) > 0) for c in curves):
         ax.set_yscale("log")
@@ -71,7 +71,7 @@ def psf_figure(runs: Mapping[str, Telemetry], strehl: Mapping[str, float], path:
     half = n / 2 / pad  # lambda/D per pixel = 1 / padding
     fig = Figure(figsize=(3.2 * len(items) + 1.0, 3.6), layout="constrained")
     axes = fig.subplots(1, len(items), squeeze=False)[0]
-    im = None
+    im: Any = None
     for ax, (title, img) in zip(axes, items):
         im = ax.imshow(np.clip(img, vmax * 1e-4, None), norm=norm, cmap="inferno", origin="lower",
                        extent=(-half, half, -half, half))
@@ -84,7 +84,7 @@ def psf_figure(runs: Mapping[str, Telemetry], strehl: Mapping[str, float], path:
     return _save(fig, path)
 
 
-def modal_variance_figure(modal_variance: Mapping[str, Sequence[float]], path: Path, n_controlled: int | None = None,
+def modal_variance_figure(modal_variance: Mapping[str, Sequence[float] | np.ndarray], path: Path, n_controlled: int | None = None,
                           reference: str = "integrator", candidate: str = "po4ao") -> Path:
     """Residual mean square per KL mode for each controller (log y), and candidate/reference below."""
     col = colours(list(modal_variance))

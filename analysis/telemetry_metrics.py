@@ -189,6 +189,9 @@ def frame_accounting(t: Telemetry) -> dict[str, int | None]:
     where neither says."""
     s, summary = t.series, t.plant_summary
 
+    answered: int | None
+    held: int | None
+
     def known(key: str) -> int | None:
         return int(summary[key]) if key in summary else None
 

@@ -25,8 +25,8 @@ import numpy as np  # noqa: E402
 from machine import cpu_name  # noqa: F401 - first: sets one BLAS/numba thread before numpy loads
 
 from po4ao.common import config  # noqa: E402
+from po4ao.common.metrics import MODE_GROUPS  # noqa: E402
 from po4ao.plant.backends import build_system  # noqa: E402
-from po4ao.plant.optical_gains import MODE_GROUPS  # noqa: E402
 from po4ao.plant.stepper import run_standalone  # noqa: E402
 
 

@@ -464,7 +464,7 @@ def describe(cfg: Config | None = None) -> list[tuple[str, str, Any, str]]:
         value = getattr(cfg, f.name)
         if dataclasses.is_dataclass(value):
             hints = typing.get_type_hints(type(value))
-            docs = field_docs(type(value))
+            docs = field_docs(typing.cast(type, type(value)))
             for g in dataclasses.fields(value):
                 rows.append((f"{f.name}.{g.name}", _type_name(hints[g.name]), getattr(value, g.name), docs.get(g.name, "")))
         else:

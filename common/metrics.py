@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+MODE_GROUPS = {"tip/tilt": (0, 2), "low": (2, 10), "middle": (10, 60), "high": (60, None)}
+"""KL mode groups of the reports, as 0-based [first, last) ranges (None: to the last controlled)."""
+
 
 def rms_over_time(rms_per_frame: np.ndarray) -> float:
     """Time-averaged rms: sqrt(mean over frames of the per-frame variance) [same unit]."""
@@ -22,3 +25,13 @@ def modal_variance(modes_nm: np.ndarray) -> np.ndarray:
     [nm^2]. The mean square, not the variance about the mean: a static residual is an error too."""
     m = np.asarray(modes_nm, dtype=float)
     return np.mean(m * m, axis=0)
+
+
+def group_medians(gains: np.ndarray) -> dict[str, float]:
+    """Median optical gain of each MODE_GROUPS group present in `gains` (every controlled mode, in order)."""
+    out = {}
+    for name, (a, b) in MODE_GROUPS.items():
+        part = np.asarray(gains)[a:b]
+        if part.size:
+            out[name] = float(np.median(part))
+    return out

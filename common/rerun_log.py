@@ -23,6 +23,7 @@ import logging
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -45,6 +46,13 @@ class RerunTarget:
     """Recording id: processes that share it log into one recording."""
     root: str = ""
     """Entity-path prefix, e.g. 'po4ao' for the PO4AO phase of a `po4ao run`."""
+
+    @property
+    def path(self) -> Path:
+        """The .rrd file of a save target."""
+        if self.arg is None:
+            raise ValueError(f"rerun target {self.mode!r} has no path")
+        return Path(self.arg)
 
     def argv(self) -> list[str]:
         """The command-line arguments that describe this target (for a child process)."""
@@ -119,7 +127,7 @@ class Recorder:
         self.target = target or RerunTarget()
         self.enabled = self.target.mode != "off"
         self.url: str | None = None
-        self._rec = None
+        self._rec: Any = None  # a rerun.RecordingStream once enabled (rerun is imported only then)
         if not self.enabled:
             return
         import rerun as rr
@@ -128,8 +136,8 @@ class Recorder:
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=t.recording_id)
         bp = blueprint(list(blueprint_roots) if t.root == "" else [t.root])
         if t.mode == "save":
-            Path(t.arg).parent.mkdir(parents=True, exist_ok=True)
-            rec.save(t.arg, default_blueprint=bp)
+            t.path.parent.mkdir(parents=True, exist_ok=True)
+            rec.save(t.path, default_blueprint=bp)
         elif t.mode == "spawn":
             rec.spawn(default_blueprint=bp)
         elif t.mode == "serve":
@@ -236,7 +244,7 @@ class Fleet:
         if t.mode == "off":
             return []
         if t.mode == "save":
-            part = Path(t.arg).parent / "rerun" / f"{service}{'-' + root if root else ''}.rrd"
+            part = t.path.parent / "rerun" / f"{service}{'-' + root if root else ''}.rrd"
             self.parts.append(part)
             sink = ["save", str(part)]
         else:
@@ -250,9 +258,9 @@ class Fleet:
         parts = [p for p in self.parts if p.is_file()]
         if not parts:
             return None
-        n = merge(parts, Path(self.target.arg), self.target.recording_id or "po4ao")
+        n = merge(parts, self.target.path, self.target.recording_id or "po4ao")
         log.info("rerun: %d chunks from %d services merged into %s", n, len(parts), self.target.arg)
-        return Path(self.target.arg)
+        return self.target.path
 
     def close(self) -> None:
         if self._server is not None:
@@ -290,7 +298,7 @@ def merge(inputs: Sequence[Path], output: Path, recording_id: str) -> int:
     """Merge the recordings saved by several processes into one .rrd; returns the chunks written."""
     from rerun.chunk import ChunkStore, RrdReader
 
-    chunks = []
+    chunks: list[Any] = []
     for p in inputs:
         chunks.extend(RrdReader(str(p)).stream().collect().stream())
     ChunkStore.from_chunks(chunks).write_rrd(str(output), application_id=APPLICATION_ID, recording_id=recording_id)

@@ -29,6 +29,7 @@ import logging
 import os
 import shutil
 import sys
+import threading
 import time
 import tomllib
 from collections.abc import Mapping, Sequence
@@ -125,7 +126,7 @@ class Planned:
     """First frame of the evaluation window [frames]."""
 
 
-def plan(opts: BenchOptions, out: Path, overrides: list[str] = ()) -> list[Planned]:
+def plan(opts: BenchOptions, out: Path, overrides: Sequence[str] = ()) -> list[Planned]:
     """Every scenario x seed, in order (raises ConfigError for a bad scenario or override)."""
     ropts = run_options(opts)
     runs = []
@@ -319,14 +320,14 @@ def take_phases(base_dir: Path, run_dir: Path, labels: Sequence[str]) -> None:
 class Bench:
     """Runs the planned run folders one after the other with one progress bar, then the tables."""
 
-    def __init__(self, opts: BenchOptions, out: Path, overrides: list[str] = (), progress: bool = True,
+    def __init__(self, opts: BenchOptions, out: Path, overrides: Sequence[str] = (), progress: bool = True,
                  argv: list[str] | None = None):
         self.opts, self.out, self.progress, self.argv = opts, out, progress, argv
         self.ropts = run_options(opts)
         self.phases = phases(self.ropts)
         self.labels = [ph.label for ph in self.phases]
         self.planned = plan(opts, out, list(overrides))
-        self.stop = None
+        self.stop: threading.Event | None = None
         self.results: dict[Path, RunResult] = {}
 
     def decisions(self) -> list[tuple[Planned, Resume]]:

@@ -4,11 +4,12 @@ bus session that watches the services' liveliness tokens and status messages."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -49,8 +50,12 @@ def core_plan() -> dict[str, Any]:
     return {"actor": None, "plant": None, "learner": None, "actor_realtime": False}
 
 
+def _no_rerun(service: str) -> list[str]:
+    return []
+
+
 def service_argv(service: str, config_path: Path, loop: str, listen: str | None, connect: list[str],
-                 opts: Any = None, sets: list[str] = ()) -> list[str]:
+                 opts: Any = None, sets: Sequence[str] = ()) -> list[str]:
     """The command line of one service on the run's effective config file, with its options object."""
     argv = [console_script(f"po4ao-{service}"), "--scenario", str(config_path), "--loop", loop]
     for s in sets:
@@ -63,9 +68,9 @@ def service_argv(service: str, config_path: Path, loop: str, listen: str | None,
 
 
 def start_services(children: Children, *, config_path: Path, loop: str, endpoint: str, connect: list[str], logs: Path,
-                   label: str, cores: dict[str, int | None], plant: PlantOptions, actor: ActorOptions,
-                   learner: LearnerOptions | None = None, sets: list[str] = (),
-                   rerun: Callable[[str], list[str]] = lambda service: []) -> tuple[str, ...]:
+                   label: str, cores: Mapping[str, Any], plant: PlantOptions, actor: ActorOptions,
+                   learner: LearnerOptions | None = None, sets: Sequence[str] = (),
+                   rerun: Callable[[str], list[str]] | None = None) -> tuple[str, ...]:
     """Start the plant (listening on `endpoint`), the learner (when `learner` is given: PO4AO) and the
     actor (connecting to the plant and to `connect`), each with its options and `rerun(service)`'s
     flags; the cores come from `cores` (`core_plan`). Returns the services started.
@@ -73,6 +78,7 @@ def start_services(children: Children, *, config_path: Path, loop: str, endpoint
     plant waits for the actor before frame 0."""
     everyone = [endpoint, *connect]
     plant = dataclasses.replace(plant, progress=False)
+    rerun = rerun or _no_rerun
     children.start("plant", service_argv("plant", config_path, loop, endpoint, connect, plant, sets) + rerun("plant"),
                    logs / f"plant-{label}.log", cpu=cores["plant"])
     started: tuple[str, ...] = ("plant", "actor")
@@ -97,10 +103,10 @@ class Watch:
         self.status: dict[str, Status] = {}
         self._lock = threading.Lock()
         for s in SERVICES:
-            self.bus.watch_liveliness(self.keys.alive_any(s), lambda key, up, s=s: self._on_alive(s, up))
+            self.bus.watch_liveliness(self.keys.alive_any(s), functools.partial(self._on_alive, s))
             self.bus.subscribe_callback(self.keys.status(s), self._on_status)
 
-    def _on_alive(self, service: str, up: bool) -> None:
+    def _on_alive(self, service: str, _key: str, up: bool) -> None:
         (self.alive[service].set if up else self.alive[service].clear)()
 
     def _on_status(self, sample: Any) -> None:

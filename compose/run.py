@@ -216,6 +216,9 @@ class Experiment:
         ep = plant_endpoint()
         connect = [ep, *self.opts.connect]
         sets = self._sets(ph)
+        fleet = self.fleet
+        if fleet is None:
+            raise RuntimeError("run_phase before the rerun fleet is set up")
         rec: dict[str, Any] = {"controller": ph.controller, "gain": ph.gain, "in_plant": False, "endpoint": ep, "children": {}}
         self.record["phases"][ph.label] = rec
         started = time.monotonic()
@@ -232,7 +235,7 @@ class Experiment:
                 learner=LearnerOptions(device=self.opts.learner_device, wait_plant=self.opts.start_timeout_s,
                                        summary_json=svc / f"learner-{ph.label}.json",
                                        checkpoint=svc / f"learner-{ph.label}.ckpt") if ph.learns else None,
-                rerun=lambda service: self.fleet.argv(service, ph.label))
+                rerun=lambda service: fleet.argv(service, ph.label))
             plant = children.running[0]
             rec["children"] = {c.name: {"pid": c.pid, "argv": c.argv} for c in children.running}
             self._write_record()
@@ -297,10 +300,14 @@ class Experiment:
         `text_of(frames)` (default: the services' states on `watch`)."""
         from tqdm import tqdm
 
-        if frames_now is None:
-            frames_now = lambda: int(watch.counter("plant", "frames"))  # noqa: E731
-        if text_of is None:
-            text_of = lambda frames: self._phase_text(ph, watch, frames)  # noqa: E731
+        if watch is not None:
+            on_bus = watch
+            if frames_now is None:
+                frames_now = lambda: int(on_bus.counter("plant", "frames"))  # noqa: E731
+            if text_of is None:
+                text_of = lambda frames: self._phase_text(ph, on_bus, frames)  # noqa: E731
+        if frames_now is None or text_of is None:
+            raise ValueError("_follow: without a Watch, frames_now and text_of are needed")
 
         with tqdm(total=self.frames, desc=ph.label, unit="frame", disable=not self.progress, mininterval=0.5,
                   dynamic_ncols=True) as bar:

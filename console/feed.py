@@ -10,6 +10,7 @@ and samples the series, at most one point per `period_s`.
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 import threading
@@ -122,7 +123,7 @@ class Feed:
     def start(self) -> Feed:
         for s in SERVICES:
             self.bus.subscribe_callback(self.keys.status(s), self._on_status)
-            self.bus.watch_liveliness(self.keys.alive_any(s), lambda key, up, s=s: self._on_alive(s, key, up))
+            self.bus.watch_liveliness(self.keys.alive_any(s), functools.partial(self._on_alive, s))
         self.bus.subscribe_callback(self.keys.science, self._on_science)
         return self
 
@@ -199,7 +200,7 @@ class Feed:
         """Everything the page shows, JSON-ready (no NaN)."""
         now = self.clock() - self.t0
         with self._lock:
-            services = {}
+            services: dict[str, dict[str, Any]] = {}
             for s in SERVICES:
                 st, t = self._status.get(s, (None, None))
                 services[s] = {

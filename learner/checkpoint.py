@@ -117,7 +117,7 @@ def _digest(e: dict[str, Any]) -> str:
     for k in EPISODE_KEYS:
         a = np.ascontiguousarray(e[k])
         h.update(f"{k}:{a.dtype.str}:{a.shape};".encode())
-        h.update(a.reshape(-1).view(np.uint8))
+        h.update(a.reshape(-1).view(np.uint8).tobytes())
     return h.hexdigest()
 
 
@@ -125,7 +125,7 @@ def _write_episode(dest: Path, e: dict[str, Any]) -> Path:
     fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **{k: np.asarray(e[k]) for k in EPISODE_KEYS})
+            np.savez(fh, **{k: np.asarray(e[k]) for k in EPISODE_KEYS})  # type: ignore[arg-type]  # numpy types **kwds as allow_pickle
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, dest)

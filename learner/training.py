@@ -138,7 +138,7 @@ class Trainer:
         with torch.no_grad():
             self.policy.modal_w.zero_()
             self.policy.modal_w[0].fill_(-g * scale)
-            if self.policy_ema is not None:
+            if self.policy_ema is not None and self.policy_ema.modal_w is not None:
                 self.policy_ema.modal_w.copy_(self.policy.modal_w)
 
     def _batch(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -264,6 +264,8 @@ class Trainer:
         """One step of the policy-weight average: ema <- beta ema + (1 - beta) theta (parameters only;
         the buffers, the warm-up scales and the modal filter, are the raw policy's: `published_policy`)."""
         beta = self.hp.policy_ema
+        if self.policy_ema is None:
+            raise RuntimeError("update_ema without an average (po4ao.policy_ema = 0)")
         with torch.no_grad():
             for pe, p in zip(self.policy_ema.parameters(), self.policy.parameters()):
                 pe.lerp_(p, 1.0 - beta)

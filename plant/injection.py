@@ -47,12 +47,13 @@ class DropInjector:
         self.bursts[:] = 0
         self._burst_left = 0
         self._gap_left = 0
-        self._rng = None
+        self._rng: np.random.Generator | None = None
         if self.enabled:
             self._rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(DROP_STREAM,)))
             self._gap_left = self._gap()
 
     def _gap(self) -> int:
+        assert self._rng is not None  # only when enabled
         return int(self._rng.geometric(self._p)) - 1
 
     def drop(self) -> bool:

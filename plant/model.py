@@ -21,23 +21,67 @@ from .sim.science import ScienceCamera
 from .sim.system import Frame
 
 
+class MirrorCounts(Protocol):
+    """What the plant's summary reads from a model's DM."""
+
+    @property
+    def n_saturated(self) -> int:
+        """Actuator-frames clamped at the stroke limit since reset [-]."""
+        ...
+
+    @property
+    def n_applied(self) -> int:
+        """Actuator-frames applied since reset [-]."""
+        ...
+
+
 class PlantModel(Protocol):
     """A telescope + single-conjugate AO system stepped frame by frame."""
 
-    cfg: Config
-    """The config it was built from."""
-    geometry: DMGeometry
-    """The DM's grid of valid actuators."""
-    pupil: Pupil
-    """The pupil's sampling."""
-    science: ScienceCamera
-    """The science camera (PSFs, long exposure)."""
-    calibration: Calibration
-    """Interaction matrix, reconstructor and modal basis, measured at build."""
-    delay: int
-    """Loop delay: a command computed from frame t shapes frame t + delay [frames]."""
-    last_residual: np.ndarray
-    """The residual optical path of the last frame on the pupil grid [m]."""
+    @property
+    def cfg(self) -> Config:
+        """The config it was built from."""
+        ...
+
+    @property
+    def geometry(self) -> DMGeometry:
+        """The DM's grid of valid actuators."""
+        ...
+
+    @property
+    def pupil(self) -> Pupil:
+        """The pupil's sampling."""
+        ...
+
+    @property
+    def science(self) -> ScienceCamera:
+        """The science camera (PSFs, long exposure)."""
+        ...
+
+    @property
+    def calibration(self) -> Calibration:
+        """Interaction matrix, reconstructor and modal basis, measured at build."""
+        ...
+
+    @property
+    def dm(self) -> MirrorCounts:
+        """The deformable mirror."""
+        ...
+
+    @property
+    def delay(self) -> int:
+        """Loop delay: a command computed from frame t shapes frame t + delay [frames]."""
+        ...
+
+    @property
+    def photons(self) -> float:
+        """Photons from the guide star over the pupil per frame [photons]."""
+        ...
+
+    @property
+    def last_residual(self) -> np.ndarray:
+        """The residual optical path of the last frame on the pupil grid [m]."""
+        ...
 
     def reset(self, seed: int) -> Frame:
         """Fresh turbulence, vibrations and noise for `seed`, a flat DM; frame 0."""
@@ -79,5 +123,9 @@ class PlantModel(Protocol):
         """Turbulence + vibrations at the current frame, zero outside the pupil [m]."""
         ...
 
+    def wfs_images(self) -> np.ndarray:
+        """The last WFS read as the detector's pupil images (the live view)."""
+        ...
 
-__all__ = ["PlantModel"]
+
+__all__ = ["MirrorCounts", "PlantModel"]

@@ -358,6 +358,10 @@ class OOPAOSystem:
         finally:
             self.dm.oopao.coefs = restore
 
+    def wfs_images(self) -> np.ndarray:
+        """The pyramid's last detector frame [photons]."""
+        return self.wfs.pupil_images(self.last_wfs)
+
     def command_opd(self, command: np.ndarray) -> np.ndarray:
         """The DM's optical path of a command on the pupil grid, zero outside the pupil [m]."""
         out = np.zeros(self._mask.shape)

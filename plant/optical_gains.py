@@ -15,9 +15,6 @@ import numpy as np
 
 from .model import PlantModel
 
-MODE_GROUPS = {"tip/tilt": (0, 2), "low": (2, 10), "middle": (10, 60), "high": (60, None)}
-"""KL mode groups of the reports, as 0-based [first, last) ranges (None: to the last controlled)."""
-
 
 def optical_gains(system: PlantModel, residual: np.ndarray, modes: list[int] | None = None) -> np.ndarray:
     """Each mode's push-pull response around `residual` (a residual optical path map on the pupil
@@ -30,14 +27,4 @@ def optical_gains(system: PlantModel, residual: np.ndarray, modes: list[int] | N
         probe = system.command_opd(amp * cal.modal_basis[:, k])
         ds = system.probe(residual + probe) - system.probe(residual - probe)
         out[n] = float(cal.modal_reconstructor[k] @ ds) / (2 * amp)
-    return out
-
-
-def group_medians(gains: np.ndarray) -> dict[str, float]:
-    """Median optical gain of each MODE_GROUPS group present in `gains` (every controlled mode, in order)."""
-    out = {}
-    for name, (a, b) in MODE_GROUPS.items():
-        part = np.asarray(gains)[a:b]
-        if part.size:
-            out[name] = float(np.median(part))
     return out

@@ -33,7 +33,7 @@ import logging
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -234,7 +234,7 @@ class PlantService:
     def _publish_obs(self) -> int:
         """Publish the current frame's Obs (and its science image, when it has one); when [clock ns]."""
         st = self.stepper
-        f = st.current
+        f = st.frame
         # into the writer's preallocated payload (float64 obs written as float32 in place)
         self._obs_pub.put(self._obs_writer.encode(self._seq["obs"], self.clock.time_ns(), f.frame, f.obs, float(f.residual_nm),
                                                   self.safe_mode, st.applied_command, st.applied_source, st.applied_frame))
@@ -256,9 +256,9 @@ class PlantService:
             psf_long=(sci.cut(long_exposure) / peak).astype(np.float32))))
         self._seq["science"] += 1
 
-    def _take_cmd(self, frame: int, deadline: float, until_token_goes: bool = False) -> tuple[Cmd, int] | tuple[None, None]:
+    def _take_cmd(self, frame: int, deadline: float, until_token_goes: bool = False) -> tuple[Cmd | None, int]:
         """The first valid Cmd for `frame` that arrives by `deadline` [clock s], and when it arrived
-        [clock ns]; everything else is counted and dropped. until_token_goes: give up when no actor
+        [clock ns; 0 with none]; everything else is counted and dropped. until_token_goes: give up when no actor
         token is left (a long wait: no command will come)."""
         while True:
             remaining = deadline - self.clock.perf_counter()
@@ -266,7 +266,7 @@ class PlantService:
             sample = self.clock.recv(self._cmd_sub, min(max(remaining, 0.0), 0.25))
             if sample is None:
                 if remaining <= 0 or self.stop.is_set() or (until_token_goes and not self._actor_alive.is_set()):
-                    return None, None
+                    return None, 0
                 continue
             cmd = self._valid_cmd(sample.payload, frame, sample.t_ns)
             if cmd is not None:
@@ -396,7 +396,7 @@ class PlantService:
             if self.cfg.plant.paced:  # at most loop_hz; a frame that took longer is not made up by a burst
                 next_step = max(next_step + period, clock.perf_counter())
                 clock.sleep_until(next_step)
-            frame = self.stepper.current.frame
+            frame = self.stepper.frame.frame
             operator = self.operator_safe_mode  # a request during the frame takes effect at the next one
             t_pub = self._publish_obs()
             if ahead:  # the same frames as without (the delay hides v_t from frame t + 1); the numba
@@ -413,7 +413,7 @@ class PlantService:
                 command, safe, held = self._missed(frame, held, self._actor_alive.is_set(), "a command discarded, none to hold")
             elif cmd is not None:
                 held = self._accept(frame, cmd, t_cmd - t_pub)
-                command, safe = held.command, False
+                command, safe = cast(np.ndarray, held.command), False
             else:
                 why = "no live actor" if not self._actor_alive.is_set() else f"no command within {wait:.3f} s"
                 command, safe, held = self._safe_frame(frame, why), True, HeldCommand()
@@ -429,7 +429,7 @@ class PlantService:
                      self.stepper.system.delay)
         next_tick = clock.perf_counter()
         while not self._done():
-            frame = self.stepper.current.frame
+            frame = self.stepper.frame.frame
             operator = self.operator_safe_mode  # a request during the frame takes effect at the next one
             t_pub = self._publish_obs()
             if ahead:  # the next frame does not depend on this command: simulate it meanwhile
@@ -447,7 +447,7 @@ class PlantService:
                 command, safe, held = self._operator_frame(frame, cmd, None if cmd is None else t_cmd - t_pub), True, HeldCommand()
             elif cmd is not None:
                 held = self._accept(frame, cmd, t_cmd - t_pub)
-                command, safe = held.command, False
+                command, safe = cast(np.ndarray, held.command), False
             else:
                 command, safe, held = self._missed(frame, held, self._actor_alive.is_set(), "no command yet")
             clock.sleep_until(deadline)  # apply at the tick, not before: the frame rate is the clock's
@@ -463,7 +463,7 @@ class PlantService:
         rec = self.rerun
         if not rec.enabled:
             return
-        f, s = self.stepper.current, self.system
+        f, s = self.stepper.frame, self.system
         now = self.clock.time_ns()
         row = self.stepper.last_figures
         self._rr.add(f.frame - 1, now, row["residual_nm"], row["strehl"], row["n_saturated"], row["safe_mode"],
@@ -473,7 +473,7 @@ class PlantService:
         if f.frame % RERUN_IMAGE_EVERY == 0:
             rec.image("residual_map", f.frame, now, s.last_residual * 1e9)
             rec.image("dm_command", f.frame - 1, now, s.geometry.to_grid(command))
-            rec.image("wfs", f.frame, now, s.wfs.pupil_images(s.last_wfs))
+            rec.image("wfs", f.frame, now, s.wfs_images())
         if f.frame % RERUN_PSF_EVERY == 0 and s.science.n_exposures:
             le = s.science.cut(s.science.long_exposure())
             rec.image("psf_long", f.frame, now, np.log10(np.maximum(le / s.science.peak_dl, 1e-6)))

@@ -18,11 +18,12 @@ import numpy as np
 
 from po4ao.common import config as config_mod
 from po4ao.common.control.integrator import Integrator, integrator_step
+from po4ao.common.metrics import group_medians
 from po4ao.common.telemetry import TelemetryWriter
 from po4ao.common.transport.messages import APPLIED_SOURCES
 
 from .model import PlantModel
-from .optical_gains import group_medians, optical_gains
+from .optical_gains import optical_gains
 from .sim.system import AOSystem, Frame
 
 log = logging.getLogger("po4ao.plant")
@@ -80,7 +81,7 @@ class SystemStepper:
         """The frame whose Obs it answered (-1: none, the internal integrator's) [frames]."""
         self._prefetched: Frame | None = None
         """The next frame, measured ahead by `prefetch` (loop delay >= 2 frames)."""
-        self._prefetched_products: tuple | None = None
+        self._prefetched_products: tuple[np.ndarray, np.ndarray | None] | None = None
         """The telemetry's products of `current`, taken before `prefetch` moved the system on."""
         self._t0 = time.perf_counter()
         if telemetry is not None:
@@ -136,8 +137,7 @@ class SystemStepper:
 
     def internal_command(self) -> np.ndarray:
         """The internal integrator's answer to the current frame (standalone control and safe mode)."""
-        assert self.current is not None
-        return self.integrator.step(self.current.obs)
+        return self.integrator.step(self.frame.obs)
 
     def prefetch(self) -> bool:
         """Measure the next frame now, before the current frame's command is known (loop delay >= 2
@@ -147,7 +147,7 @@ class SystemStepper:
             return True
         if self.system.delay < 2:
             return False
-        self._prefetched_products = self._frame_products(self.current)  # taken before the system moves on
+        self._prefetched_products = self._frame_products(self.frame)  # taken before the system moves on
         self._maybe_probe()
         if self.n_recorded + 1 == self.stats_from:
             self.system.science.reset()  # the long exposure covers the statistics window only
@@ -195,7 +195,14 @@ class SystemStepper:
         if every > 0 and t > 0 and (t - self.stats_from) % every == 0:
             self.optical_gains.append((t, optical_gains(self.system, self.system.last_residual)))
 
-    def _frame_products(self, f: Frame) -> tuple | None:
+    @property
+    def frame(self) -> Frame:
+        """The current frame (`current`, once `reset` gave frame 0)."""
+        if self.current is None:
+            raise RuntimeError("SystemStepper: reset() first")
+        return self.current
+
+    def _frame_products(self, f: Frame) -> tuple[np.ndarray, np.ndarray | None] | None:
         """What the telemetry keeps of frame f from the system's state: its modal residual and PSF cut-out."""
         if self.telemetry is None:
             return None
@@ -221,12 +228,14 @@ class SystemStepper:
         self.safe_mode_frames += safe_mode
         if self.telemetry is not None:
             tm = self._tm
-            for k, v in {**row, "frame": f.frame, "obs": f.obs, "command": command}.items():
+            values: dict[str, Any] = {**row, "frame": f.frame, "obs": f.obs, "command": command}
+            for k, v in values.items():
                 tm[k].append(v)
             tm["command_source"].append(APPLIED_SOURCES.index(self.applied_source))
             tm["command_frame"].append(self.applied_frame)
             tm["injected_drop"].append(injected)
             products, self._prefetched_products = self._prefetched_products or self._frame_products(f), None
+            assert products is not None  # with telemetry
             modes, psf = products
             tm["residual_modes_nm"].append(modes)
             if psf is not None:
@@ -305,7 +314,7 @@ def wire_integrator_command(stepper: SystemStepper) -> np.ndarray:
     pixel), would then fall out of step with the bus run's after a few hundred frames: the same
     statistics, not the same frames."""
     integ = stepper.integrator
-    obs = stepper.current.obs.astype(np.float32).astype(np.float64)
+    obs = stepper.frame.obs.astype(np.float32).astype(np.float64)
     v = integrator_step(stepper.applied_command.astype(np.float64), obs, integ.gain, integ.leak)
     return v.astype(np.float32).astype(np.float64)
 
@@ -354,7 +363,7 @@ def run_standalone(
             stepper.advance(wire_integrator_command(stepper), source="safe")
             if i % 256 == 255:
                 bar.update(256)
-                bar.set_postfix(residual_nm=f"{stepper.current.residual_nm:.0f}", refresh=False)
+                bar.set_postfix(residual_nm=f"{stepper.frame.residual_nm:.0f}", refresh=False)
                 if not progress and time.perf_counter() - last_line >= PROGRESS_LOG_S:
                     line()
                     last_line = time.perf_counter()

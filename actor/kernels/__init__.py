@@ -72,6 +72,8 @@ def _load() -> tuple[ModuleType | None, str]:
         return None, f"extension not built ({build_dir()} has none: run ./scripts/setup)"
     try:
         spec = importlib.util.spec_from_file_location(NAME, so)
+        if spec is None or spec.loader is None:
+            raise ImportError(f"no loader for {so}")
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
     except Exception as exc:  # an ABI or a loader error: the Python path still runs

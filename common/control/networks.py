@@ -25,7 +25,7 @@ warm-up standard deviations:  [o_t, o_(t-1), ..., o_(t-k+1), a_(t-1), ..., a_(t-
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -100,6 +100,11 @@ def _conv_stack(c_in: int, filters: int) -> nn.Sequential:
 class Policy(nn.Module):
     """pi_theta: normalised state (B, 2k, n, n) -> normalised action (B, n_act) in the controlled modes."""
 
+    index: torch.Tensor
+    modal_q: torch.Tensor
+    obs_scale: torch.Tensor
+    act_scale: torch.Tensor
+
     def __init__(self, arch: dict[str, Any], modal_q: np.ndarray | torch.Tensor):
         """modal_q: Q (n_act, m) of `modal_projection` (the modal filter is Q Q^T)."""
         super().__init__()
@@ -151,6 +156,9 @@ class Dynamics(nn.Module):
     separate `_conv_stack` (`member`, `load_members`), initialised alike (same fan-in per member).
     """
 
+    index: torch.Tensor
+    modal_q: torch.Tensor
+
     def __init__(self, arch: dict[str, Any], ensemble: int, modal_q: np.ndarray | torch.Tensor | None = None):
         """modal_q: Q (n_act, m), needed with the modal branch (arch "modal_branch")."""
         super().__init__()
@@ -197,12 +205,12 @@ class Dynamics(nn.Module):
 
     def member(self, e: int) -> nn.Sequential:
         """Member e as a separate `_conv_stack` (a copy of its weights)."""
-        c_in = self.net[0].in_channels
-        out = _conv_stack(c_in, self.filters).to(self.net[0].weight.device)
+        first = cast(nn.Conv2d, self.net[0])
+        out = _conv_stack(first.in_channels, self.filters).to(first.weight.device)
         with torch.no_grad():
-            for conv, mine, s in zip(out[::2], self.net[::2], self._slices(e)):
-                conv.weight.copy_(mine.weight[s])
-                conv.bias.copy_(mine.bias[s])
+            for (w, b), (mw, mb), s in zip(_layers(out), _layers(self.net), self._slices(e)):
+                w.copy_(mw[s])
+                b.copy_(mb[s])
         return out
 
     def load_members(self, members: list[nn.Sequential]) -> None:
@@ -211,9 +219,19 @@ class Dynamics(nn.Module):
             raise ValueError(f"{len(members)} members for an ensemble of {self.ensemble}")
         with torch.no_grad():
             for e, m in enumerate(members):
-                for conv, mine, s in zip(m[::2], self.net[::2], self._slices(e)):
-                    mine.weight[s].copy_(conv.weight)
-                    mine.bias[s].copy_(conv.bias)
+                for (w, b), (mw, mb), s in zip(_layers(m), _layers(self.net), self._slices(e)):
+                    mw[s].copy_(w)
+                    mb[s].copy_(b)
+
+
+def _layers(stack: nn.Sequential) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(weight, bias) of each convolution of a `_conv_stack` (or the ensemble's stack), in order."""
+    out = []
+    for m in list(stack)[::2]:
+        conv = cast(nn.Conv2d, m)
+        assert conv.bias is not None  # every convolution of the stacks has one
+        out.append((conv.weight, conv.bias))
+    return out
 
 
 def to_grid(values: torch.Tensor, index: torch.Tensor, n_across: int) -> torch.Tensor:

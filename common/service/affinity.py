@@ -26,7 +26,9 @@ def available_cpus() -> list[int]:
 
 def _ranges(cpus: list[int]) -> str:
     """'0-3,6' for [0, 1, 2, 3, 6]."""
-    out, start, prev = [], None, None
+    out: list[str] = []
+    start: int | None = None
+    prev = -2
     for c in cpus:
         if start is None:
             start = prev = c

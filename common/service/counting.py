@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 from collections import Counter
+from collections.abc import Mapping
 
 log = logging.getLogger(__name__)
 
@@ -67,7 +68,7 @@ def rejections(what: str, logger: logging.Logger | None = None, **kwargs) -> Rej
     return dataclasses.field(default_factory=lambda: Rejections(what, logger, **kwargs))
 
 
-def merged(*parts: dict[str, float]) -> dict[str, float]:
+def merged(*parts: Mapping[str, float]) -> dict[str, float]:
     """One Status dict from several (a service's counters, its links', its gauges); a name in two
     parts is a bug (one would hide the other): ValueError."""
     out: dict[str, float] = {}

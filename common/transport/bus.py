@@ -335,14 +335,14 @@ class Bus(HandleOwner):
                 key, priority=zenoh.Priority.DATA, congestion_control=zenoh.CongestionControl.BLOCK)
         put = zpub.put
 
-        def put_fn(payload: bytes) -> None:
+        def put_fn(payload: bytes | bytearray) -> None:
             put(_as_bytes(payload))
 
         def matched_fn(timeout_s: float) -> bool:
             matched = threading.Event()
             listener = zpub.declare_matching_listener(lambda status: matched.set() if status.matching else None)
             try:  # the status after the listener exists: a match in between is not missed
-                return zpub.matching_status.matching or matched.wait(timeout_s)
+                return bool(zpub.matching_status.matching) or matched.wait(timeout_s)  # type: ignore[attr-defined]
             finally:
                 listener.undeclare()
 

@@ -105,7 +105,7 @@ class Handle:
 class Publisher(Handle):
     """Publishes on one concrete key. `put(payload)`; `wait_matched(timeout_s)`; `close()` undeclares."""
 
-    def __init__(self, key: str, kind: str, put_fn: Callable[[bytes], None], close_fn: Callable[[], Any] | None = None,
+    def __init__(self, key: str, kind: str, put_fn: Callable[[bytes | bytearray], None], close_fn: Callable[[], Any] | None = None,
                  matched_fn: Callable[[float], bool] | None = None):
         super().__init__(close_fn, key=key)
         self.kind = kind
@@ -121,7 +121,7 @@ class Publisher(Handle):
             raise NotImplementedError("this publisher cannot tell whether a subscriber matches")
         return self._matched(timeout_s)
 
-    def put(self, payload: bytes) -> None:
+    def put(self, payload: bytes | bytearray) -> None:
         """Publish `payload` (bytes-like). 'reliable' publishers may block while the network is congested."""
         if self._closed:
             raise RuntimeError(f"publisher on {self.key!r} is closed")
@@ -339,6 +339,10 @@ def check_publisher_kind(kind: str) -> str:
 
 class HandleOwner:
     """What Bus and FakeBus share: every handle they declare is tracked and closed with them."""
+
+    def close(self) -> None:
+        """Close every handle declared, then the transport (each bus's own)."""
+        raise NotImplementedError
 
     def _init_handles(self) -> None:
         self._lock = threading.Lock()

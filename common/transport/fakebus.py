@@ -222,7 +222,7 @@ class FakeBus(HandleOwner):
         reliable = kind == "reliable"
         net = self.network
 
-        def put(payload: bytes) -> None:
+        def put(payload: bytes | bytearray) -> None:
             net._publish(Sample(bytes(payload), key, net.clock.perf_counter_ns()), reliable)
 
         return self._track(Publisher(key, kind, put, matched_fn=lambda timeout_s: net._wait_matched(key, timeout_s)))  # type: ignore[return-value]
@@ -233,7 +233,10 @@ class FakeBus(HandleOwner):
         check_key_expr(key)
         sub = Subscription(key, kind, DEFAULT_SIZE.get(kind, 1) if size is None else size)
         push = sub._push
-        i = self.network._add_sub(key, lambda s, reliable: push(s, reliable=reliable))
+        def deliver(s: Sample, reliable: bool) -> None:
+            push(s, reliable=reliable)
+
+        i = self.network._add_sub(key, deliver)
         sub._close_fn = lambda: self.network._remove_sub(i)
         return self._track(sub)  # type: ignore[return-value]
 

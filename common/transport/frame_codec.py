@@ -52,7 +52,7 @@ class FrameLayout:
     """The payload of one message class for fixed strings (loop, session, the class's str fields)
     and `n_act`-long float32 arrays, with the offset of each value ('slots')."""
 
-    def __init__(self, cls: type, *, loop: str, session: str, strs: dict[str, str], n_act: int) -> None:
+    def __init__(self, cls: type[Message], *, loop: str, session: str, strs: dict[str, str], n_act: int) -> None:
         self.key: tuple = ()
         """The reader's key for it: (payload length, strings)."""
         buf = bytearray()
@@ -240,7 +240,7 @@ class FrameReader:
             ro = b.view()
             ro.flags.writeable = False
             self._ro[k] = ro
-        self._msg = None
+        self._msg: Message | None = None
         self.fast = 0
         self.slow = 0
 

@@ -408,7 +408,7 @@ class ControlReply(Message):
                 raise MessageError(f"ControlReply.state[{k!r}]: {type_name(x)} is not a str, int, float or bool", reason="type")
 
 
-MESSAGES = (Obs, Cmd, ReplayChunk, PolicyWeights, ReplayHead, PolicyHeld, Status, Calibration, Science, OpticalGains,
+MESSAGES: tuple[type[Message], ...] = (Obs, Cmd, ReplayChunk, PolicyWeights, ReplayHead, PolicyHeld, Status, Calibration, Science, OpticalGains,
             ControlRequest, ControlReply)
 """Every message class, in the order of docs/protocol.md."""
 
@@ -423,7 +423,7 @@ def wire_fields(cls: type) -> dict[str, Any]:
     return {f.name: rule_of(f) for f in dataclasses.fields(cls)}
 
 
-_SPECS: dict[type, dict[str, Any]] = {cls: wire_fields(cls) for cls in MESSAGES}
+_SPECS: dict[type[Message], dict[str, Any]] = {cls: wire_fields(cls) for cls in MESSAGES}
 assert not any({"schema", "version"} & spec.keys() for spec in _SPECS.values()), "a field shadows the envelope"
 _SUPPORTED = {cls: frozenset({VERSION}) for cls in _SPECS}
 _KEYS = {cls: frozenset(spec) | {"schema", "version"} for cls, spec in _SPECS.items()}
@@ -472,7 +472,7 @@ def encode(msg: Message) -> bytes:
     return msgpack.packb(wire, use_bin_type=True)
 
 
-def decode(payload: bytes, expected: type, *, loop: str | None = None, n_act: int | None = None,
+def decode(payload: bytes, expected: type[Message], *, loop: str | None = None, n_act: int | None = None,
            max_bytes: int = MAX_BYTES) -> Any:
     """Check a payload and return it as an `expected` message, or raise MessageError.
 

@@ -32,7 +32,7 @@ from po4ao.common.service.counting import Counters, Rejections, rejections
 from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.messages import MessageError, PolicyHeld, PolicyWeights, decode, encode
 
-from .bus_types import BusLike
+from .bus_types import BusLike, Publisher
 
 log = logging.getLogger(__name__)
 
@@ -64,7 +64,7 @@ class PolicyPublisher:
         self.bus, self.keys = bus, keys
         self._log = logger or log
         self.counters = PublisherCounters()
-        self._pub = None
+        self._pub: Publisher | None = None
         self._seq = 0
         self._latest: bytes | None = None
         self._latest_lock = threading.Lock()
@@ -108,6 +108,8 @@ class PolicyPublisher:
         payload = encode(PolicyWeights(loop=self.keys.loop_name, session=self.bus.zid, seq=self._seq,
                                        policy_version=int(version), arch=arch, tensors=tensors,
                                        trained_on_episode=int(trained_on_episode)))
+        if self._pub is None:
+            raise RuntimeError("PolicyPublisher.publish before start()")
         self._pub.put(payload)
         self._seq += 1
         with self._latest_lock:

@@ -24,6 +24,7 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,7 +33,7 @@ from po4ao.common.service.counting import Counters, Rejections, merged, rejectio
 from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.messages import MessageError, ReplayChunk, ReplayHead, decode, encode
 
-from .bus_types import BusLike
+from .bus_types import BusLike, Subscription
 
 log = logging.getLogger(__name__)
 
@@ -235,7 +236,7 @@ class SeqTracker:
         self.last = shipped - 1
         return missing
 
-    def resume(self, source: str | None, last: int, missing: list[int] = ()) -> None:
+    def resume(self, source: str | None, last: int, missing: Sequence[int] = ()) -> None:
         """Continue a sequence saved with a checkpoint: `last` the newest seq in its replay, `missing`
         the ones still looked for then (looked for again from now)."""
         self.source, self.last = source, last
@@ -260,9 +261,11 @@ class SeqTracker:
         return gone
 
     def _mark_missing(self, upto: int, now: float) -> int:
-        n = upto - self.last - 1
+        last = self.last
+        assert last is not None  # a sequence is open: its callers checked
+        n = upto - last - 1
         if n > 0:
-            self.missing.update(dict.fromkeys(range(self.last + 1, upto), now))
+            self.missing.update(dict.fromkeys(range(last + 1, upto), now))
             self.counts.seq_gaps += n
             self.counts.seq_gap_events += 1
         return max(n, 0)
@@ -305,7 +308,7 @@ class ReplayReceiver:
         self._queue: collections.deque[ReplayChunk] = collections.deque()
         self._ready = threading.Condition()
         self._stop = threading.Event()
-        self._sub = None
+        self._sub: Subscription | None = None
         self._threads: list[threading.Thread] = []
 
     # -- the service's side ------------------------------------------------------------------------
@@ -345,7 +348,7 @@ class ReplayReceiver:
             chunks = self.take()
             return chunks, {"source": self.seq.source, "last": self.seq.last, "missing": sorted(self.seq.missing)}
 
-    def resume(self, position: dict[str, Any]) -> None:
+    def resume(self, position: dict[str, Any] | None) -> None:
         """Continue the sequence a checkpoint saved (`take_with_position`): the chunks shipped since
         show as a gap at the next chunk, and are fetched again."""
         if isinstance(position, dict) and position.get("last") is not None:
@@ -366,6 +369,7 @@ class ReplayReceiver:
     # -- receive thread ----------------------------------------------------------------------------
     def _receive(self) -> None:
         sub, c = self._sub, self.counters
+        assert sub is not None  # subscribe() came first
         while True:
             sample = sub.recv(timeout_s=0.5)
             if sample is None:

@@ -201,9 +201,9 @@ def _check_finite(a: np.ndarray, where: str) -> None:
     flat = a if a.ndim == 1 else a.reshape(-1)
     n, block = flat.size, 1 << 16
     if n <= block:
-        n_ok = np.count_nonzero(np.isfinite(flat))
+        n_ok = int(np.count_nonzero(np.isfinite(flat)))
     else:
-        n_ok = sum(np.count_nonzero(np.isfinite(flat[i:i + block])) for i in range(0, n, block))
+        n_ok = sum(int(np.count_nonzero(np.isfinite(flat[i:i + block]))) for i in range(0, n, block))
     if n_ok != n:
         raise MessageError(f"{where}: non-finite values ({n - n_ok} of {n})", reason="nonfinite")
 

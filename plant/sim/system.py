@@ -98,6 +98,7 @@ class AOSystem:
         self.vibrations = Vibrations(
             self.pupil, v.frequencies_hz, v.amplitudes_nm, v.angles_deg, v.fluctuation_period_s, v.fluctuation_depth, self.dt_s
         )
+        self.wfs: GeometricPyramid | ConvolutionalPyramid | DiffractivePyramid
         if w.model == "fast":
             self.wfs = GeometricPyramid(self.pupil, w.n_sub, w.modulation_lambda_over_d, w.wavelength_m)
         elif w.model == "convolutional":
@@ -204,6 +205,10 @@ class AOSystem:
         finally:
             if saved is not None:
                 self.last_wfs = saved
+
+    def wfs_images(self) -> np.ndarray:
+        """The last WFS read as the detector's four pupil images [e-] (noise off: fractions of the flux)."""
+        return self.wfs.pupil_images(self.last_wfs)
 
     def command_opd(self, command: np.ndarray) -> np.ndarray:
         """The DM's optical path of a command on the pupil grid, zero outside the pupil [m]."""

@@ -44,8 +44,11 @@ def _bad_commands(loop: str, frame: int, n_act: int, session: str) -> list[tuple
 
 def test_plant_process_serves_obs_takes_cmds_and_rejects_bad_ones(services, client_bus, loop_name, plant_endpoint, tmp_path):
     out = tmp_path / "run"
+    # every frame must be answered by this test's client, which a loaded machine may pause for a
+    # second or more: the plant waits up to 30 s for each command before its safe mode takes the frame
     plant = services("plant", ["po4ao-plant", "--scenario", "tiny", "--loop", loop_name, "--listen", plant_endpoint,
-                               "--frames", str(FRAMES), "--wait-actor", "60", "--out", str(out)])
+                               "--frames", str(FRAMES), "--wait-actor", "60", "--out", str(out),
+                               "--set", "plant.cmd_timeout_s=30"])
     bus = client_bus("actor")
     k = Keys(loop_name)
     obs_sub = bus.subscribe(k.obs, kind="fifo")

@@ -121,3 +121,18 @@ def test_dependency_direction(part, allowed):
     crossing = sorted((n, m) for n, deps in _graph().items() if _part(n) == part
                       for m in deps if _part(m) not in allowed | {part})
     assert crossing == []
+
+
+def test_analysis_imports_common_alone():
+    crossing = sorted((n, m) for n, deps in _graph().items() if _part(n) == "po4ao.analysis"
+                      for m in deps if _part(m) not in ("po4ao.common", "po4ao.analysis"))
+    assert crossing == []
+
+
+def test_compose_takes_from_the_services_their_options_alone():
+    """The supervisor starts the services as processes: of theirs it imports the options (their command
+    lines) and the learner's checkpoint layout (where a run's replay episodes are), nothing that runs."""
+    allowed = {f"po4ao.{s}.options" for s in ("plant", "actor", "learner")} | {"po4ao.learner.checkpoint"}
+    crossing = sorted((n, m) for n, deps in _graph().items() if _part(n) == "po4ao.compose"
+                      for m in deps if _part(m) in ("po4ao.plant", "po4ao.actor", "po4ao.learner") and m not in allowed)
+    assert crossing == []
