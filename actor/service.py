@@ -1,7 +1,7 @@
 """`po4ao-actor`: the controller in the loop, on one pinned core.
 
 Wiring: the calibration link (the plant's mask, modal basis, rate), the frames link (`ObsGate` in,
-`CommandOut` out, `po4ao.actor.frames`), the replay link's sending end (`ReplaySender`), the
+`CommandOut` out, `po4ao.common.transport.frames_link`), the replay link's sending end (`ReplaySender`), the
 policy link's receiving end (`PolicyClient`), the runner (`po4ao.actor.runner`: PO4AO's
 `EpisodeRunner`, the plain `IntegratorRunner`, the baselines, behind `po4ao.actor.switching.SwitchingRunner`),
 the control link's server (`actor/control`: the operator switches the controller and sets the
@@ -43,14 +43,15 @@ from po4ao.common.service.options import Invocation, OptionError, ServiceCommand
 from po4ao.common.transport.bus_types import BusLike
 from po4ao.common.transport.calibration_link import fetch_calibration
 from po4ao.common.transport.control_link import ControlRefused, ControlServer
+from po4ao.common.transport.frames_link import CommandOut, ObsGate
 from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.policy_link import PolicyClient
 from po4ao.common.transport.replay_link import ReplaySender
 from po4ao.common.transport.status_link import StatusPublisher
 
 from .build import make_runner
+from .counters import ActorCounters
 from .frame_log import FrameLog
-from .frames import ActorCounters, CommandOut, ObsGate
 from .options import ActorOptions
 from .placement import LOOP_PRIORITY, place_actor
 from .runner import Runner

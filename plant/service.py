@@ -17,10 +17,11 @@ Every Obs says which command the DM took at the previous step (`applied_command`
 `applied_frame`: the stepper's record of it). Fault injection (`plant.inject_drop_fraction`,
 `injection.DropInjector`) discards the actor's command of a scheduled frame as if it were late: the
 frame is held as on a missed realtime tick, in both modes.
-Every Cmd is validated: schema, version, loop, shape, dtype, finite values; then its `session` must
-name a session that held one of the loop's actor liveliness tokens (`alive/actor/<zid>`) when the
-Cmd arrived (an actor that answers its last frame and exits at once is still obeyed); then the frame. A rejected one is counted by reason ('publisher' for a foreign session), logged, and never
-reaches the DM.
+Every Cmd goes through the frames link's gate (`po4ao.common.transport.frames_link.CmdGate`): schema,
+version, loop, shape, dtype, finite values; a session that held one of the loop's actor liveliness
+tokens when the Cmd arrived; the current frame. A rejected one is counted by reason ('publisher'
+for a foreign session), logged, and never reaches the DM. The loop is one (`PlantService._run`);
+what lockstep and realtime do differently is its timing (`Lockstep`, `Realtime`).
 An operator console (`plant/control`, po4ao.common.transport.control_link) can put the plant in safe
 mode: from the next frame the internal integrator answers every frame, in both modes (the actor's
 commands still arrive, lockstep still waits for them, and they are counted in `overridden_cmds`, not
@@ -45,14 +46,13 @@ from po4ao.common.service.options import Invocation
 from po4ao.common.telemetry import TelemetryWriter
 from po4ao.common.transport.bus_types import BusLike
 from po4ao.common.transport.control_link import ControlServer
-from po4ao.common.transport.frame_codec import FrameReader, ObsWriter
+from po4ao.common.transport.frames_link import CmdGate, ObsWriter
 from po4ao.common.transport.keys import Keys
 from po4ao.common.transport.messages import (
     OPTICAL_GAIN_RANGE,
     Calibration,
     Cmd,
     ControlRequest,
-    MessageError,
     OpticalGains,
     Science,
     Status,
@@ -128,12 +128,8 @@ class PlantService:
         self.max_held = max(1, round(p.cmd_timeout_s * self.cfg.loop.loop_hz))
         """The most consecutive frames a command is held before safe mode [frames]."""
         self.state = "starting"
-        self._actor_alive = threading.Event()
-        self._actor_zids: set[str] = set()
-        """Zenoh sessions holding an actor token of this loop: the only ones whose Cmd is applied."""
-        self._actor_gone: dict[str, int] = {}
-        """Sessions whose actor token went, and when [clock ns]: a Cmd that arrived before (an actor that
-        answered its last frame and exited while the plant measured the next) is still its actor's."""
+        self.cmd_gate = CmdGate(self.keys, self.n_act, self.counts, self.clock.perf_counter_ns, log)
+        """The frames link's end here: which commands are applied, and which actors are alive."""
         self._seq = {"obs": 0, "status": 0, "science": 0, "optical_gains": 0}
         self._gains_sent = 0  # the stepper's optical-gain probes published so far
         self._last_status = -float("inf")
@@ -157,25 +153,6 @@ class PlantService:
             )
         )
 
-    def _on_actor(self, key: str, alive: bool) -> None:
-        zid = self.keys.token_zid("actor", key)
-        if alive:
-            if zid is None:
-                log.warning("an actor token without a session id (%s): its commands will be refused", key)
-                return
-            self._actor_zids.add(zid)
-            self._actor_alive.set()
-            log.info("actor is alive (%s)", key)
-        else:
-            if zid in self._actor_zids:
-                self._actor_gone[zid] = self.clock.perf_counter_ns()
-                while len(self._actor_gone) > 16:  # only the newest departures can still have a Cmd queued
-                    del self._actor_gone[next(iter(self._actor_gone))]
-            self._actor_zids.discard(zid)
-            if not self._actor_zids:
-                self._actor_alive.clear()
-            log.warning("actor's liveliness token is gone (%s)", key)
-
     def run(self) -> dict[str, Any]:
         k, bus = self.keys, self.bus
         calibration = self._calibration_payload()
@@ -186,10 +163,9 @@ class PlantService:
         self._optical_gains_pub = bus.publisher(k.optical_gains, kind="lossy")
         self._cmd_sub = bus.subscribe(k.cmd, kind="latest", size=64)
         self._obs_writer = ObsWriter(loop=k.loop_name, session=bus.zid, n_act=self.n_act)
-        self._cmd_reader = FrameReader(Cmd, loop=k.loop_name, n_act=self.n_act)
         bus.queryable(k.calibration, lambda _payload: calibration)
         self.control = ControlServer(bus, k, "plant", self._on_control, self.control_state, logger=log).start()
-        bus.watch_liveliness(k.alive_any("actor"), self._on_actor)
+        bus.watch_liveliness(k.alive_any("actor"), self.cmd_gate.on_actor_token)
         bus.liveliness_token(k.alive("plant"))
         bus.liveliness_token(k.alive_token("plant", bus.zid))  # names this session: the actor takes Obs only from it
         log.info("plant up: loop %r, %s mode, scenario %s, %d actuators, %d controlled modes",
@@ -203,10 +179,10 @@ class PlantService:
             if self.cfg.plant.mode == "lockstep":
                 self._wait_for_actor()
                 self.state = "running"
-                self._run_lockstep()
+                self._run(Lockstep(self))
             else:
                 self.state = "running"
-                self._run_realtime()
+                self._run(Realtime(self))
         finally:
             self.control.close()
         self.state = "stopped"
@@ -216,15 +192,15 @@ class PlantService:
 
     def _wait_for_actor(self) -> None:
         wait_s = self.opts.wait_actor
-        if self._actor_alive.is_set() or wait_s <= 0:
+        if self.cmd_gate.actor_alive.is_set() or wait_s <= 0:
             return
         log.info("lockstep: waiting up to %.0f s for an actor", wait_s)
         deadline = self.clock.perf_counter() + wait_s
         while not self.stop.is_set() and (left := deadline - self.clock.perf_counter()) > 0:
-            if self.clock.wait(self._actor_alive, min(left, 0.2)):
+            if self.clock.wait(self.cmd_gate.actor_alive, min(left, 0.2)):
                 return
             self._publish_status()
-        if not self._actor_alive.is_set():
+        if not self.cmd_gate.actor_alive.is_set():
             log.warning("no actor after %.0f s: starting on the internal integrator (safe mode)", wait_s)
 
     # -- one frame's parts ---------------------------------------------------------------------------
@@ -265,32 +241,12 @@ class PlantService:
             # looked at least once: a command may have come while the plant was busy past the deadline
             sample = self.clock.recv(self._cmd_sub, min(max(remaining, 0.0), 0.25))
             if sample is None:
-                if remaining <= 0 or self.stop.is_set() or (until_token_goes and not self._actor_alive.is_set()):
+                if remaining <= 0 or self.stop.is_set() or (until_token_goes and not self.cmd_gate.actor_alive.is_set()):
                     return None, 0
                 continue
-            cmd = self._valid_cmd(sample.payload, frame, sample.t_ns)
+            cmd = self.cmd_gate.accept(sample.payload, frame, sample.t_ns)
             if cmd is not None:
                 return cmd, sample.t_ns
-
-    def _valid_cmd(self, payload: bytes, frame: int, arrived_ns: int) -> Cmd | None:
-        """The Cmd in `payload` if it is valid, from the loop's actor (a session holding an actor
-        token when the Cmd arrived) and for `frame`; else None (counted)."""
-        try:
-            cmd = self._cmd_reader.decode(payload)  # into the reader's buffers, valid until the next one
-        except MessageError as exc:
-            self.counts.rejected_cmds.add(exc.reason, str(exc))
-            return None
-        if cmd.session not in self._actor_zids and not arrived_ns <= self._actor_gone.get(cmd.session, -1):
-            # not the loop's actor (another process on the key, a test tool, a stale actor)
-            self.counts.rejected_cmds.add("publisher", f"Cmd from session {cmd.session!r} which holds no actor token of loop {self.keys.loop_name}")
-            return None
-        if cmd.frame < frame:
-            self.counts.stale_cmds += 1  # an answer to an earlier frame: late, never applied out of order
-            return None
-        if cmd.frame > frame:
-            self.counts.rejected_cmds.add("frame", f"Cmd for frame {cmd.frame} while frame {frame} is current")
-            return None
-        return cmd
 
     def _accept(self, frame: int, cmd: Cmd, latency_ns: int) -> HeldCommand:
         """Frame `frame` goes to the actor's `cmd` (leaving safe mode): counted and timed."""
@@ -371,7 +327,7 @@ class PlantService:
         actor; after a frame without a command (safe mode) with a live actor a short grace (a slow
         actor can still catch up and take over again) instead of the full cmd_timeout_s every frame."""
         timeout = self.cfg.plant.cmd_timeout_s
-        if not self._actor_alive.is_set():
+        if not self.cmd_gate.actor_alive.is_set():
             return period
         if self._no_cmd:
             return min(timeout, max(10 * period, 0.02))
@@ -383,78 +339,45 @@ class PlantService:
         self._to_rerun(command)
         self._publish_status()
 
-    # -- the loops -----------------------------------------------------------------------------------
-    def _run_lockstep(self) -> None:
-        clock, period = self.clock, 1.0 / self.cfg.loop.loop_hz
-        next_step = clock.perf_counter()
-        held = HeldCommand()  # the actor's last command: what a discarded (injected) command's frame holds
-        ahead = self.opts.lockstep_prefetch and self.stepper.system.delay >= 2
+    # -- the loop ----------------------------------------------------------------------------------
+    def _run(self, timing: Lockstep | Realtime) -> None:
+        """Frame after frame until done: Obs out, the frame's command in (by the timing's deadline),
+        the DM stepped; `timing` is what lockstep and realtime do differently."""
+        held = HeldCommand()  # the actor's last command: what a missed tick or a discarded command's frame holds
+        ahead = timing.ahead and self.stepper.system.delay >= 2
         if ahead:
-            log.info("lockstep: each next frame is measured while the actor computes (loop delay %d frames)",
-                     self.stepper.system.delay)
+            log.info("%s: each next frame is measured while the actor computes (loop delay %d frames)",
+                     self.cfg.plant.mode, self.stepper.system.delay)
+        timing.start()
         while not self._done():
-            if self.cfg.plant.paced:  # at most loop_hz; a frame that took longer is not made up by a burst
-                next_step = max(next_step + period, clock.perf_counter())
-                clock.sleep_until(next_step)
+            timing.before_obs()
             frame = self.stepper.frame.frame
             operator = self.operator_safe_mode  # a request during the frame takes effect at the next one
             t_pub = self._publish_obs()
             if ahead:  # the same frames as without (the delay hides v_t from frame t + 1); the numba
                 self.stepper.prefetch()  # kernels run without the GIL, so the Cmd is mostly stamped when it comes
             drop = self.injector.drop()  # drawn every frame, whatever the actor does: the schedule is the seed's
-            wait = self._lockstep_wait(period)
-            cmd, t_cmd = self._take_cmd(frame, clock.perf_counter() + wait, wait > self.cfg.plant.cmd_timeout_s)
+            deadline, why_none, until_token_goes = timing.deadline()
+            cmd, t_cmd = self._take_cmd(frame, deadline, until_token_goes)
+            if cmd is not None and timing.late(t_cmd, deadline):
+                cmd = None  # it came after the tick (the plant only looked later): missed all the same
             self._no_cmd = cmd is None
             injected = cmd is not None and drop and not operator
             if operator:  # still paced by the actor's answers, which are not applied
                 command, safe, held = self._operator_frame(frame, cmd, None if cmd is None else t_cmd - t_pub), True, HeldCommand()
-            elif injected:
+            elif injected:  # discarded as if it had missed the frame
                 self.counts.injected_drops += 1
-                command, safe, held = self._missed(frame, held, self._actor_alive.is_set(), "a command discarded, none to hold")
+                command, safe, held = timing.discarded(frame, held)
             elif cmd is not None:
                 held = self._accept(frame, cmd, t_cmd - t_pub)
                 command, safe = cast(np.ndarray, held.command), False
             else:
-                why = "no live actor" if not self._actor_alive.is_set() else f"no command within {wait:.3f} s"
-                command, safe, held = self._safe_frame(frame, why), True, HeldCommand()
+                command, safe, held = timing.missing(frame, held, why_none)
+            timing.before_apply(deadline)
             self._advance(command, safe, held, injected)
+            timing.after_apply(deadline)
             self._stepped(command)
 
-    def _run_realtime(self) -> None:
-        clock, period = self.clock, 1.0 / self.cfg.loop.loop_hz
-        held = HeldCommand()  # the last command: a stalled actor keeps its token alive, so held at most max_held ticks
-        ahead = self.stepper.system.delay >= 2
-        if ahead:
-            log.info("realtime: each next frame is measured while the actor computes (loop delay %d frames)",
-                     self.stepper.system.delay)
-        next_tick = clock.perf_counter()
-        while not self._done():
-            frame = self.stepper.frame.frame
-            operator = self.operator_safe_mode  # a request during the frame takes effect at the next one
-            t_pub = self._publish_obs()
-            if ahead:  # the next frame does not depend on this command: simulate it meanwhile
-                self.stepper.prefetch()
-            drop = self.injector.drop()  # drawn every tick, whatever the actor does: the schedule is the seed's
-            deadline = next_tick + period
-            cmd, t_cmd = self._take_cmd(frame, deadline)
-            if cmd is not None and t_cmd > deadline * 1e9:
-                cmd = None  # it came after the tick (the plant only looked later): missed all the same
-            injected = cmd is not None and drop and not operator
-            if injected:
-                self.counts.injected_drops += 1
-                cmd = None  # discarded as if it had missed the tick
-            if operator:
-                command, safe, held = self._operator_frame(frame, cmd, None if cmd is None else t_cmd - t_pub), True, HeldCommand()
-            elif cmd is not None:
-                held = self._accept(frame, cmd, t_cmd - t_pub)
-                command, safe = cast(np.ndarray, held.command), False
-            else:
-                command, safe, held = self._missed(frame, held, self._actor_alive.is_set(), "no command yet")
-            clock.sleep_until(deadline)  # apply at the tick, not before: the frame rate is the clock's
-            self._advance(command, safe, held, injected)
-            now = clock.perf_counter()
-            next_tick = deadline if now - deadline < period else now  # a period behind: no burst to catch up
-            self._stepped(command)
 
     # -- rerun (buffered columns and decimated images; nothing when off) ---------------------------
     def _to_rerun(self, command: np.ndarray) -> None:
@@ -522,6 +445,89 @@ class PlantService:
         extra.update(self.timing.summary())
         extra.update(mode=self.cfg.plant.mode, loop=self.keys.loop_name, paced=bool(self.cfg.plant.paced))
         return self.stepper.finish(extra)
+
+
+class Lockstep:
+    """Lockstep timing: each frame waits for its command (`PlantService._lockstep_wait`), at most
+    loop_hz when `plant.paced`; no command in time: the internal integrator takes the frame; a
+    discarded (injected) command's frame holds the last one."""
+
+    def __init__(self, plant: PlantService):
+        self.plant = plant
+        self.period = 1.0 / plant.cfg.loop.loop_hz
+        self.ahead = bool(plant.opts.lockstep_prefetch)
+        self._next_step = 0.0
+
+    def start(self) -> None:
+        self._next_step = self.plant.clock.perf_counter()
+
+    def before_obs(self) -> None:
+        if self.plant.cfg.plant.paced:  # at most loop_hz; a frame that took longer is not made up by a burst
+            clock = self.plant.clock
+            self._next_step = max(self._next_step + self.period, clock.perf_counter())
+            clock.sleep_until(self._next_step)
+
+    def deadline(self) -> tuple[float, str, bool]:
+        """(deadline [clock s], why a frame without a command goes to safe mode, give up when the actor's token goes)."""
+        p = self.plant
+        wait = p._lockstep_wait(self.period)
+        return p.clock.perf_counter() + wait, f"no command within {wait:.3f} s", wait > p.cfg.plant.cmd_timeout_s
+
+    def late(self, t_cmd_ns: int, deadline: float) -> bool:
+        return False  # lockstep waits for the frame's command: never too late
+
+    def discarded(self, frame: int, held: HeldCommand) -> tuple[np.ndarray, bool, HeldCommand]:
+        p = self.plant
+        return p._missed(frame, held, p.cmd_gate.actor_alive.is_set(), "a command discarded, none to hold")
+
+    def missing(self, frame: int, held: HeldCommand, why: str) -> tuple[np.ndarray, bool, HeldCommand]:
+        p = self.plant
+        why = "no live actor" if not p.cmd_gate.actor_alive.is_set() else why
+        return p._safe_frame(frame, why), True, HeldCommand()
+
+    def before_apply(self, deadline: float) -> None:
+        return None
+
+    def after_apply(self, deadline: float) -> None:
+        return None
+
+
+class Realtime:
+    """Realtime timing: a tick every period on the wall clock; a command that misses its tick (or is
+    discarded) is a dropped frame: the last command is held, at most `max_held` ticks, then safe mode."""
+
+    def __init__(self, plant: PlantService):
+        self.plant = plant
+        self.period = 1.0 / plant.cfg.loop.loop_hz
+        self.ahead = True  # the next frame does not depend on this command: simulate it meanwhile
+        self._next_tick = 0.0
+
+    def start(self) -> None:
+        self._next_tick = self.plant.clock.perf_counter()
+
+    def before_obs(self) -> None:
+        return None
+
+    def deadline(self) -> tuple[float, str, bool]:
+        return self._next_tick + self.period, "no command yet", False
+
+    def late(self, t_cmd_ns: int, deadline: float) -> bool:
+        return t_cmd_ns > deadline * 1e9
+
+    def discarded(self, frame: int, held: HeldCommand) -> tuple[np.ndarray, bool, HeldCommand]:
+        return self.missing(frame, held, "no command yet")
+
+    def missing(self, frame: int, held: HeldCommand, why: str) -> tuple[np.ndarray, bool, HeldCommand]:
+        p = self.plant
+        return p._missed(frame, held, p.cmd_gate.actor_alive.is_set(), why)
+
+    def before_apply(self, deadline: float) -> None:
+        self.plant.clock.sleep_until(deadline)  # apply at the tick, not before: the frame rate is the clock's
+
+    def after_apply(self, deadline: float) -> None:
+        now = self.plant.clock.perf_counter()
+        self._next_tick = deadline if now - deadline < self.period else now  # a period behind: no burst to catch up
+
 
 
 def _policy_in_loop(cmd: Cmd) -> int:

@@ -26,9 +26,9 @@ import msgpack
 import numpy as np
 
 from po4ao.common.transport.messages import (
-    _CHECKS,
-    _KEYS,
     APPLIED_SOURCES,
+    CHECKS,
+    KEYS,
     MAX_BYTES,
     VERSION,
     Cmd,
@@ -286,7 +286,7 @@ class FrameReader:
         if not _finite(self._joint, self._joint_ok):
             return None
         try:
-            _CHECKS[self.cls](d, self.n_act)
+            CHECKS[self.cls](d, self.n_act)
         except MessageError:
             return None
         return self._msg
@@ -335,6 +335,6 @@ class FrameReader:
         return len(self._known)
 
 
-assert all(set(_KEYS[c]) == {"schema", "version"} | set(wire_fields(c)) for c in (Obs, Cmd))
+assert all(set(KEYS[c]) == {"schema", "version"} | set(wire_fields(c)) for c in (Obs, Cmd))
 
 __all__ = ["CmdWriter", "FrameLayout", "FrameReader", "MAX_LAYOUTS", "ObsWriter"]

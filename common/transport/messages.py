@@ -9,7 +9,7 @@ arbitrary code.
 
 Each field's wire rule is declared once, on the field (`wire(Int())`, rules in
 `po4ao.common.transport.wire`); checks across fields are each class's `check`. The codec's tables
-(`_SPECS`, `_KEYS`, `_PLANS`) are derived from the dataclass fields.
+(`_SPECS`, `KEYS`, `_PLANS`) are derived from the dataclass fields.
 
 `encode` checks a message before it leaves (types, dtypes, ranks, finite values) and `decode`
 checks everything a hostile or out-of-date sender could get wrong, raising `MessageError` with a
@@ -426,10 +426,12 @@ def wire_fields(cls: type) -> dict[str, Any]:
 _SPECS: dict[type[Message], dict[str, Any]] = {cls: wire_fields(cls) for cls in MESSAGES}
 assert not any({"schema", "version"} & spec.keys() for spec in _SPECS.values()), "a field shadows the envelope"
 _SUPPORTED = {cls: frozenset({VERSION}) for cls in _SPECS}
-_KEYS = {cls: frozenset(spec) | {"schema", "version"} for cls, spec in _SPECS.items()}
+KEYS = {cls: frozenset(spec) | {"schema", "version"} for cls, spec in _SPECS.items()}
+"""Every message's map keys on the wire: its fields and the envelope (the frames codec reads by them)."""
 _PLANS = {cls: tuple((key, rule.enc, rule.dec, f"{cls.__name__}.{key}") for key, rule in spec.items())
           for cls, spec in _SPECS.items()}
-_CHECKS = {cls: cls.check for cls in _SPECS}
+CHECKS = {cls: cls.check for cls in _SPECS}
+"""Every message's cross-field check (`Message.check`), the last step of a decode (the frames codec's too)."""
 
 
 def _loop_error(loop: str) -> str | None:
@@ -468,7 +470,7 @@ def encode(msg: Message) -> bytes:
     values = msg.__dict__
     for key, enc, _, where in plan:
         wire[key] = enc(values[key], where)
-    _CHECKS[cls](values, None)
+    CHECKS[cls](values, None)
     return msgpack.packb(wire, use_bin_type=True)
 
 
@@ -513,7 +515,7 @@ def decode(payload: bytes, expected: type[Message], *, loop: str | None = None, 
         reads = ", ".join(map(str, sorted(_SUPPORTED[expected])))
         raise MessageError(f"unsupported version {version} of {expected.SCHEMA} (this build reads {reads})", reason="version")
 
-    if d.keys() != _KEYS[expected]:
+    if d.keys() != KEYS[expected]:
         extra = [k for k in d if k not in spec and k not in ("schema", "version")]
         if extra:
             raise MessageError(f"{name}: unknown field {extra[0]!r}", reason="field")
@@ -530,5 +532,5 @@ def decode(payload: bytes, expected: type[Message], *, loop: str | None = None, 
         raise MessageError(f"{name}.loop: {err}", reason="loop")
 
     values = {key: dec(d[key], where) for key, _, dec, where in plan}
-    _CHECKS[expected](values, n_act)
+    CHECKS[expected](values, n_act)
     return expected(**values)
