@@ -26,7 +26,7 @@ import torch
 from po4ao.common.control.networks import Policy
 
 from . import kernels
-from .fastpolicy import DENSE_FILTER_MAX_BYTES, PackedPolicy
+from .fastpolicy import DENSE_FILTER_MAX_BYTES, PackedPolicy, pack_for_engine
 
 PANEL = 64
 """The kernel's modal-filter panel width [columns]."""
@@ -73,12 +73,7 @@ class CompiledPolicy:
 
     def set_policy(self, policy: Policy | PackedPolicy) -> None:
         """Use this policy from the next act() on (the history is kept)."""
-        p = policy if isinstance(policy, PackedPolicy) else PackedPolicy(policy)
-        if p.arch.get("mask_index") != self.arch.get("mask_index") or p.w_now.shape[0] != self.f \
-                or p.w_act.shape[1] != 9 * self.k:
-            raise ValueError("the policy's architecture differs from this CompiledPolicy's")
-        if p.modal_branch:
-            raise ValueError("the CompiledPolicy has no modal branch: run such a policy on the python path (FastPolicy)")
+        p = pack_for_engine(policy, self.arch, self.f, self.k, "CompiledPolicy")
         np_ = lambda t: t.detach().numpy()  # noqa: E731
         n_act, m = p.q.shape
         thin = modal_filter_thin_compiled(n_act, m, self.bf16)

@@ -34,7 +34,7 @@ import torch
 
 from po4ao.common.control.networks import Policy
 
-from .fastpolicy import PackedPolicy, gather_tables
+from .fastpolicy import PackedPolicy, gather_tables, pack_for_engine
 
 
 def cuda_device_name() -> str:
@@ -234,12 +234,7 @@ class CudaGraphPolicy:
     def set_policy(self, policy: Policy | PackedPolicy) -> None:
         """Use this policy from the next act() on (the history is kept); its weights are copied into
         the static tensors the graphs read (captured again only if the modal filter's shape changes)."""
-        p = policy if isinstance(policy, PackedPolicy) else PackedPolicy(policy)
-        if p.arch.get("mask_index") != self.arch.get("mask_index") or p.w_now.shape[0] != self.f \
-                or p.w_act.shape[1] != 9 * self.k:
-            raise ValueError("the policy's architecture differs from this CudaGraphPolicy's")
-        if p.modal_branch:
-            raise ValueError("the CudaGraphPolicy has no modal branch: run such a policy on the python path (FastPolicy)")
+        p = pack_for_engine(policy, self.arch, self.f, self.k, "CudaGraphPolicy")
         src = {"w_now": p.w_now, "w_obs": p.w_obs, "w_act": p.w_act, "b1": p.b1, "w2": p.w2,
                "b2_col": p.b2_col, "w3": p.w3}
         src.update({"qt": p.qt, "q_scaled": p.q_scaled} if p.thin else {"out_mv": p.out_mv})

@@ -136,6 +136,19 @@ class PackedPolicy:
         self.arch = dict(arch)
 
 
+def pack_for_engine(policy: Policy | PackedPolicy, arch: dict[str, Any], filters: int, history: int,
+                    engine: str) -> PackedPolicy:
+    """`policy` packed for an engine built for `arch` (`filters` F, `history` k) that has no modal
+    branch (the compiled and the CUDA paths); ValueError if it does not fit."""
+    p = policy if isinstance(policy, PackedPolicy) else PackedPolicy(policy)
+    if p.arch.get("mask_index") != arch.get("mask_index") or p.w_now.shape[0] != filters \
+            or p.w_act.shape[1] != 9 * history:
+        raise ValueError(f"the policy's architecture differs from this {engine}'s")
+    if p.modal_branch:
+        raise ValueError(f"the {engine} has no modal branch: run such a policy on the python path (FastPolicy)")
+    return p
+
+
 class FastPolicy:
     """History rings + the split inference of one policy at a time (see the module's docstring).
 

@@ -31,6 +31,7 @@ Ctrl-C (or SIGTERM) stops everything cleanly and exits 130.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import logging
@@ -52,7 +53,7 @@ from po4ao.learner.checkpoint import episode_dir
 from po4ao.learner.options import LearnerOptions
 from po4ao.plant.options import PlantOptions
 
-from .children import STOP_TIMEOUT_S, ChildFailed, Children, describe_exit
+from .children import STOP_TIMEOUT_S, Child, ChildFailed, Children, describe_exit
 from .in_plant import LogProgress, can_run_in_plant
 from .launch import Watch, core_plan, new_loop_name, plant_endpoint, service_argv, start_services
 
@@ -208,43 +209,20 @@ class Experiment:
     def run_phase(self, ph: Phase) -> dict[str, Any]:
         """Run one controller as fresh processes (the phase's files of an earlier run deleted first:
         done here, where the files are named, so that `po4ao run` into a used folder and a resumed
-        bench both get it); an integrator phase in the plant's process when `in_plant` says so."""
+        bench both get it): the services over the bus, or an integrator phase in the plant's process
+        when `in_plant` says so. Followed until the plant has run its frames, then stopped."""
         self.clear_phase(ph.label)
-        if self.in_plant(ph):
-            return self._run_in_plant(ph)
-        out, loop = self.out, self.loop
-        ep = plant_endpoint()
-        connect = [ep, *self.opts.connect]
-        sets = self._sets(ph)
-        fleet = self.fleet
-        if fleet is None:
-            raise RuntimeError("run_phase before the rerun fleet is set up")
-        rec: dict[str, Any] = {"controller": ph.controller, "gain": ph.gain, "in_plant": False, "endpoint": ep, "children": {}}
+        in_plant = self.in_plant(ph)
+        rec: dict[str, Any] = {"controller": ph.controller, "gain": ph.gain, "in_plant": in_plant, "children": {}}
         self.record["phases"][ph.label] = rec
         started = time.monotonic()
-        with Children(self.opts.stop_timeout_s) as children, Watch(loop, connect) as watch:
-            svc = out / "services"
-            wanted = start_services(
-                children, config_path=out / "config.toml", loop=loop, endpoint=ep, connect=self.opts.connect,
-                logs=out / "logs", label=ph.label, cores=self.cores, sets=sets,
-                plant=PlantOptions(frames=self.frames, stats_from=self.eval_from, wait_actor=self.opts.start_timeout_s,
-                                   telemetry=self.telemetry_path(ph.label), summary_json=svc / f"plant-{ph.label}.json"),
-                actor=ActorOptions(controller=ph.controller, wait_plant=self.opts.start_timeout_s,
-                                   wait_learner=self.opts.start_timeout_s if ph.learns else 0.0,
-                                   summary_json=svc / f"actor-{ph.label}.json"),
-                learner=LearnerOptions(device=self.opts.learner_device, wait_plant=self.opts.start_timeout_s,
-                                       summary_json=svc / f"learner-{ph.label}.json",
-                                       checkpoint=svc / f"learner-{ph.label}.ckpt") if ph.learns else None,
-                rerun=lambda service: fleet.argv(service, ph.label))
-            plant = children.running[0]
-            rec["children"] = {c.name: {"pid": c.pid, "argv": c.argv} for c in children.running}
-            self._write_record()
-            log.info("%s: services starting (loop %s, plant on %s)", ph.label, loop, ep)
-            if not watch.wait_alive(wanted, children, self.stop, self.opts.start_timeout_s):
+        with Children(self.opts.stop_timeout_s) as children, contextlib.ExitStack() as context:
+            started_phase = self._start_in_plant(ph, children, rec) if in_plant else self._start_on_bus(ph, children, rec, context)
+            if started_phase is None:
                 return rec
-            log.info("%s: %s alive", ph.label, ", ".join(wanted))
+            plant, watch, frames_now, text_of = started_phase
             t0 = time.monotonic()
-            self._follow(ph, plant, children, watch)
+            self._follow(ph, plant, children, watch, frames_now, text_of)
             rec["wall_s"] = time.monotonic() - t0
             if self.stop.is_set():
                 return rec
@@ -254,7 +232,42 @@ class Experiment:
         self._write_record()
         return rec
 
-    def _run_in_plant(self, ph: Phase) -> dict[str, Any]:
+    def _start_on_bus(self, ph: Phase, children: Children, rec: dict[str, Any],
+                      context: contextlib.ExitStack) -> tuple[Child, Watch, None, None] | None:
+        """The phase's services on a fresh loop, and a Watch on it (held open by `context`); None when
+        they did not all come up (stopped, or past start_timeout_s)."""
+        out, loop = self.out, self.loop
+        ep = plant_endpoint()
+        connect = [ep, *self.opts.connect]
+        fleet = self.fleet
+        if fleet is None:
+            raise RuntimeError("run_phase before the rerun fleet is set up")
+        rec["endpoint"] = ep
+        watch = context.enter_context(Watch(loop, connect))
+        svc = out / "services"
+        wanted = start_services(
+            children, config_path=out / "config.toml", loop=loop, endpoint=ep, connect=self.opts.connect,
+            logs=out / "logs", label=ph.label, cores=self.cores, sets=self._sets(ph),
+            plant=PlantOptions(frames=self.frames, stats_from=self.eval_from, wait_actor=self.opts.start_timeout_s,
+                               telemetry=self.telemetry_path(ph.label), summary_json=svc / f"plant-{ph.label}.json"),
+            actor=ActorOptions(controller=ph.controller, wait_plant=self.opts.start_timeout_s,
+                               wait_learner=self.opts.start_timeout_s if ph.learns else 0.0,
+                               summary_json=svc / f"actor-{ph.label}.json"),
+            learner=LearnerOptions(device=self.opts.learner_device, wait_plant=self.opts.start_timeout_s,
+                                   summary_json=svc / f"learner-{ph.label}.json",
+                                   checkpoint=svc / f"learner-{ph.label}.ckpt") if ph.learns else None,
+            rerun=lambda service: fleet.argv(service, ph.label))
+        plant = children.running[0]
+        rec["children"] = {c.name: {"pid": c.pid, "argv": c.argv} for c in children.running}
+        self._write_record()
+        log.info("%s: services starting (loop %s, plant on %s)", ph.label, loop, ep)
+        if not watch.wait_alive(wanted, children, self.stop, self.opts.start_timeout_s):
+            return None
+        log.info("%s: %s alive", ph.label, ", ".join(wanted))
+        return plant, watch, None, None
+
+    def _start_in_plant(self, ph: Phase, children: Children,
+                        rec: dict[str, Any]) -> tuple[Child, None, Callable[[], int], Callable[[int], str]]:
         """Phase `ph` (an integrator) as one `po4ao-plant --standalone` child: the bus phase's config,
         overrides, frames, statistics window, telemetry and summary files, on the plant's core; its
         progress from the progress lines of its log (it has no bus)."""
@@ -262,30 +275,17 @@ class Experiment:
         opts = PlantOptions(standalone=True, frames=self.frames, stats_from=self.eval_from, progress=False,
                             telemetry=self.telemetry_path(ph.label), summary_json=svc / f"plant-{ph.label}.json")
         argv = service_argv("plant", self.out / "config.toml", self.loop, None, [], opts, self._sets(ph))
-        rec: dict[str, Any] = {"controller": ph.controller, "gain": ph.gain, "in_plant": True, "children": {}}
-        self.record["phases"][ph.label] = rec
-        started = time.monotonic()
-        with Children(self.opts.stop_timeout_s) as children:
-            plant = children.start("plant", argv, log_path, cpu=self.cores["plant"])
-            rec["children"] = {"plant": {"pid": plant.pid, "argv": plant.argv}}
-            self._write_record()
-            log.info("%s: in the plant's process (its own integrator, no actor, no bus)", ph.label)
-            progress = LogProgress(log_path)
-
-            def text(frames: int) -> str:
-                parts = ["evaluation"] if frames >= self.eval_from else []
-                return ", ".join([*parts, "in-plant", f"{progress.residual_nm:.0f} nm"])
-
-            t0 = time.monotonic()
-            self._follow(ph, plant, children, None, progress.poll, text)
-            rec["wall_s"] = time.monotonic() - t0
-            if self.stop.is_set():
-                return rec
-            rec["exits"] = {"plant": plant.wait(5)} | children.stop_all()
-            rec["total_s"] = time.monotonic() - started
-            self._check_exits(ph, rec)
+        plant = children.start("plant", argv, log_path, cpu=self.cores["plant"])
+        rec["children"] = {"plant": {"pid": plant.pid, "argv": plant.argv}}
         self._write_record()
-        return rec
+        log.info("%s: in the plant's process (its own integrator, no actor, no bus)", ph.label)
+        progress = LogProgress(log_path)
+
+        def text(frames: int) -> str:
+            parts = ["evaluation"] if frames >= self.eval_from else []
+            return ", ".join([*parts, "in-plant", f"{progress.residual_nm:.0f} nm"])
+
+        return plant, None, progress.poll, text
 
     def _check_exits(self, ph: Phase, rec: dict[str, Any]) -> None:
         """Raise RuntimeError for a child of the phase that did not exit cleanly."""

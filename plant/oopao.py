@@ -36,7 +36,7 @@ from .sim.detector import photons_per_frame
 from .sim.modal_basis import MODE_RMS_M, pupil_phase_covariance
 from .sim.pupil import Pupil
 from .sim.science import ScienceCamera
-from .sim.system import Frame
+from .sim.system import DelayedLoop, Frame
 from .sim.vibration import Vibrations
 
 
@@ -185,7 +185,7 @@ def build_objects(cfg: Config) -> dict[str, Any]:
     return dict(tel=tel, ngs=ngs, atm=atm, dm=dm, wfs=wfs)
 
 
-class OOPAOSystem:
+class OOPAOSystem(DelayedLoop):
     """An OOPAO SCAO model with `AOSystem`'s interface: `reset(seed)`, `step(v_t)`, `step_ahead()` and
     `queue(v_t)`, `calibration`, `geometry`, the figures every `Frame` carries.
 
@@ -294,31 +294,11 @@ class OOPAOSystem:
         self._set_noise(self.cfg.wfs.noise)
         self.dm.reset()
         self.science.reset()
-        n_act = self.geometry.n_valid
-        self._line.reset(n_act)
-        self.frame = 0
-        return self._observe(self.dm.apply(np.zeros(n_act)))
+        return self._first_frame()
 
-    def step(self, command: np.ndarray) -> Frame:
-        """Queue v_t (full DM command, computed from frame t) and measure frame t + 1."""
-        self._line.push(command)
-        return self._advance()
-
-    def step_ahead(self) -> Frame:
-        """Measure frame t + 1 before v_t is known (delay >= 2); `queue(v_t)` must follow."""
-        self._line.check_ahead()
-        return self._advance()
-
-    def queue(self, command: np.ndarray) -> None:
-        """v_t after a `step_ahead()` (it takes effect d frames after frame t)."""
-        self._line.queue(command)
-
-    def _advance(self) -> Frame:
-        applied = self.dm.apply(self._line.pop())
+    def _move(self) -> None:
         self.oopao["atm"].update()
         self.vibrations.step()
-        self.frame += 1
-        return self._observe(applied)
 
     # -- measurement -------------------------------------------------------------------------------------
     def _set_noise(self, on: bool) -> None:

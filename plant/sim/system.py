@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numba
 import numpy as np
@@ -78,7 +79,54 @@ def _residual(turb, dm, mask, out):  # pragma: no cover - compiled
     return math.sqrt(max(s2t / n - mt * mt, 0.0)), math.sqrt(max(s2r / n - mr * mr, 0.0))
 
 
-class AOSystem:
+class DelayedLoop:
+    """Time for a plant model: frame t + 1 applies the command the delay line hands the DM, then the
+    model moves its turbulence on (`_move`) and measures (`_observe`). Both optical models
+    (`AOSystem`, `OOPAOSystem`) step through it."""
+
+    _line: DelayLine
+    geometry: DMGeometry
+    dm: Any  # DeformableMirror, or the OOPAO backend's OOPAODM: apply(command) -> the command applied
+    frame: int
+
+    def _move(self) -> None:
+        """Turbulence and vibrations one frame on."""
+        raise NotImplementedError
+
+    def _observe(self, applied: np.ndarray) -> Frame:
+        """Measure the current frame with `applied` on the DM."""
+        raise NotImplementedError
+
+    def _first_frame(self) -> Frame:
+        """Frame 0 after a reset: a flat DM, the delay line full of zero commands."""
+        n_act = self.geometry.n_valid
+        self._line.reset(n_act)
+        self.frame = 0
+        return self._observe(self.dm.apply(np.zeros(n_act)))
+
+    def step(self, command: np.ndarray) -> Frame:
+        """Queue v_t (full DM command, computed from frame t) and measure frame t + 1."""
+        self._line.push(command)
+        return self._advance()
+
+    def step_ahead(self) -> Frame:
+        """Measure frame t + 1 before v_t is known (delay >= 2: frame t + 1 applies v_(t+1-d));
+        `queue(v_t)` must come before the next step."""
+        self._line.check_ahead()
+        return self._advance()
+
+    def queue(self, command: np.ndarray) -> None:
+        """v_t after a `step_ahead()` (it takes effect d frames after frame t)."""
+        self._line.queue(command)
+
+    def _advance(self) -> Frame:
+        applied = self.dm.apply(self._line.pop())
+        self._move()
+        self.frame += 1
+        return self._observe(applied)
+
+
+class AOSystem(DelayedLoop):
     """The simulated telescope + SCAO system of a `Config` (PAPYRUS by default)."""
 
     def __init__(self, cfg: Config):
@@ -147,32 +195,11 @@ class AOSystem:
         self.science.reset()
         if isinstance(self.wfs, ConvolutionalPyramid):
             self.wfs.reset()
-        n_act = self.geometry.n_valid
-        self._line.reset(n_act)
-        self.frame = 0
-        return self._observe(self.dm.apply(np.zeros(n_act)))
+        return self._first_frame()
 
-    def step(self, command: np.ndarray) -> Frame:
-        """Queue v_t (full DM command, computed from frame t) and measure frame t + 1."""
-        self._line.push(command)
-        return self._advance()
-
-    def step_ahead(self) -> Frame:
-        """Measure frame t + 1 before v_t is known (delay >= 2: frame t + 1 applies v_(t+1-d));
-        `queue(v_t)` must come before the next step."""
-        self._line.check_ahead()
-        return self._advance()
-
-    def queue(self, command: np.ndarray) -> None:
-        """v_t after a `step_ahead()` (it takes effect d frames after frame t)."""
-        self._line.queue(command)
-
-    def _advance(self) -> Frame:
-        applied = self.dm.apply(self._line.pop())
+    def _move(self) -> None:
         self.atmosphere.step()
         self.vibrations.step()
-        self.frame += 1
-        return self._observe(applied)
 
     # -- measurement -----------------------------------------------------------------------------
     def turbulence_opd(self) -> np.ndarray:
