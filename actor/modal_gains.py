@@ -29,10 +29,10 @@ from po4ao.common.service.affinity import background_thread
 from po4ao.common.transport.messages import FLAG_INTEGRATOR, Obs
 
 from .rows import DMFollower
-from .runner import NoLearning
+from .runner import FixedLaw
 
 
-class ModalGainsRunner(NoLearning):
+class ModalGainsRunner(FixedLaw):
     """The optimised-modal-gain integrator behind the `Runner` protocol (`po4ao.actor.runner`).
 
     Per frame: one (m x n_act) and one (n_act x m) product (~20 us at 241 x 209 in float64, against

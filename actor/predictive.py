@@ -42,14 +42,14 @@ from po4ao.common.service.affinity import background_thread
 from po4ao.common.transport.messages import FLAG_INTEGRATOR, FLAG_POLICY, Obs
 
 from .rows import DMFollower
-from .runner import NoLearning
+from .runner import FixedLaw
 
 log = logging.getLogger("po4ao.actor")
 
 NAME = "predictive"
 
 
-class PredictiveRunner(NoLearning):
+class PredictiveRunner(FixedLaw):
     """The predictive controller behind the `po4ao.actor.runner.Runner` protocol (see the module)."""
 
     suspended_version = 0  # the guard keeps no fit out: the predictor answers again from the next episode

@@ -9,9 +9,11 @@
   `po4ao.actor.predictive.PredictiveRunner` (`--controller predictive`): the linear baselines of the
   controller benchmark, tuned or fitted from the loop's own telemetry; no replay either.
 
-All implement every member, so the frame loop never asks what a runner can do. The actor drives
-them through `po4ao.actor.switching.SwitchingRunner`, which hands the loop from one to another at an
-episode boundary (`at_boundary`, `park`) and passes the operator's settings on (`configure`).
+Every runner implements `Runner`. Learning is a capability apart, `Learning` (replay out, weights
+in, lockstep training's wait): PO4AO's runner has it, the others do not, and the switching runner
+asks once, when it takes a runner on. The actor drives them through
+`po4ao.actor.switching.SwitchingRunner`, which hands the loop from one to another at an episode
+boundary (`at_boundary`, `park`) and passes the operator's settings on (`configure`).
 """
 
 from __future__ import annotations
@@ -84,25 +86,15 @@ class Runner(Protocol):
         """Between frames, after the command is out: the work that does not need the next
         observation; True if there was some. Optional for correctness: step gives the same command."""
 
-    def take_finished(self) -> ReplayChunk | None:
-        """The oldest episode closed and not taken yet (its envelope unstamped), or None."""
 
     def finish(self) -> None:
-        """At stop: close the open episode (take_finished then returns it)."""
+        """At stop: close the open episode (a learning runner's `take_finished` then returns it)."""
 
-    def build_policy(self, arch: dict[str, Any], tensors: dict[str, np.ndarray]) -> Any | None:
-        """A policy built from weights, on any thread (None: another architecture)."""
 
-    def offer_policy(self, policy: Any, version: int, trained_on_episode: int = -1) -> bool:
-        """Keep a built policy for the next episode boundary if it is newer; False (refused) otherwise."""
 
     def at_boundary(self, obs: Obs) -> bool:
         """Whether Obs t would open a new episode (the point where another runner may take the loop)."""
 
-    def awaited_training(self, obs: Obs) -> int:
-        """Lockstep training (po4ao.cycles_per_episode > 0): the replay episode that weights must be
-        trained on before Obs t is answered, while neither the policy in the loop nor the one waiting
-        is; -1: answer now."""
 
     def park(self, obs: Obs) -> None:
         """Obs t (at a boundary) goes to another runner: row t-1 is final with it, the open episode
@@ -114,33 +106,40 @@ class Runner(Protocol):
         (gain, leak [-] of the integrator law; hold: keep newer policy versions waiting)."""
 
 
-class NoLearning:
-    """The members every runner that learns nothing shares (the integrator and the linear
-    baselines): no replay, no policy; the last row is missing at stop (no Obs will say what the DM
-    did); an episode boundary every `episode_frames` answered frames. Needs `self.dm` (a DMFollower)
-    and `self._in_episode` (answered frames of the open episode)."""
+@runtime_checkable
+class Learning(Protocol):
+    """A runner that learns: it ships its episodes as replay and takes the learner's weights."""
+
+    def take_finished(self) -> ReplayChunk | None:
+        """The oldest episode closed and not taken yet (its envelope unstamped), or None."""
+
+    def build_policy(self, arch: dict[str, Any], tensors: dict[str, np.ndarray]) -> Any | None:
+        """A policy built from weights, on any thread (None: another architecture)."""
+
+    def offer_policy(self, policy: Any, version: int, trained_on_episode: int = -1) -> bool:
+        """Keep a built policy for the next episode boundary if it is newer; False (refused) otherwise."""
+
+    def awaited_training(self, obs: Obs) -> int:
+        """Lockstep training (po4ao.cycles_per_episode > 0): the replay episode that weights must be
+        trained on before Obs t is answered, while neither the policy in the loop nor the one waiting
+        is; -1: answer now."""
+
+
+class FixedLaw:
+    """What the runners whose law learns nothing from replay share (the integrator and the linear
+    baselines): the last row is missing at stop (no Obs will say what the DM did); an episode
+    boundary every `episode_frames` answered frames. Needs `self.dm` (a DMFollower) and
+    `self._in_episode` (answered frames of the open episode)."""
 
     dm: DMFollower
     _in_episode: int
-
-    def take_finished(self) -> None:
-        return None
 
     def finish(self) -> None:
         if self.dm.frame >= 0:
             self.dm.rows[FLAG_MISSING] += 1  # the last row: no Obs will say what the DM did
 
-    def build_policy(self, arch: dict[str, Any], tensors: dict[str, np.ndarray]) -> None:
-        return None
-
-    def offer_policy(self, policy: Any, version: int, trained_on_episode: int = -1) -> bool:
-        return False
-
     def at_boundary(self, obs: Obs) -> bool:
         return self._in_episode == 0  # episodes count answered frames
-
-    def awaited_training(self, obs: Obs) -> int:
-        return -1
 
     def park(self, obs: Obs) -> None:
         self.dm.arrive(obs)  # row t-1 final (its flag from Obs t's applied_source)
@@ -150,12 +149,12 @@ class NoLearning:
         return None  # the linear baselines keep their tuned or fitted law
 
 
-class IntegratorRunner(NoLearning):
+class IntegratorRunner(FixedLaw):
     """The plain leaky integrator, forever, with the actor's `control.gain` / `control.leak`, from
-    the DM's command: v_t = clip(leak * Obs.applied_command - gain * o_t). No learning:
-    `take_finished` never returns an episode (no replay is shipped) and `offer_policy` refuses every
-    policy; the rows are followed and counted by flag all the same. Episodes are still counted every
-    `po4ao.episode_frames` answered frames for the status."""
+    the DM's command: v_t = clip(leak * Obs.applied_command - gain * o_t). No learning (not a
+    `Learning` runner: no replay is shipped, no policy taken); the rows are followed and counted by
+    flag all the same. Episodes are still counted every `po4ao.episode_frames` answered frames for
+    the status."""
 
     phase = "integrator"
     controller = "integrator"
@@ -199,4 +198,4 @@ class IntegratorRunner(NoLearning):
         self.dm.leak = self.leak
 
 
-__all__ = ["IntegratorRunner", "NoLearning", "Runner"]
+__all__ = ["FixedLaw", "IntegratorRunner", "Learning", "Runner"]

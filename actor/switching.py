@@ -31,7 +31,7 @@ import logging
 import math
 import threading
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -42,7 +42,7 @@ from po4ao.common.transport.control_link import ControlRefused
 from po4ao.common.transport.messages import ControlRequest, Obs, ReplayChunk
 
 from .options import CONTROLLERS
-from .runner import Runner
+from .runner import Learning, Runner
 
 log = logging.getLogger("po4ao.actor")
 
@@ -82,7 +82,7 @@ class SwitchingRunner:
         """The controller in the loop (its runner answers the next frame)."""
         self._build = build
         self.learning = bool(learning)
-        self._po4ao: Any = runner if controller == "po4ao" else None  # PO4AO's EpisodeRunner (None: not built)
+        self._po4ao: Any = runner if isinstance(runner, Learning) else None  # PO4AO's EpisodeRunner (None: no learning)
         self.background = background
         self._lock = threading.Lock()
         self._asked = Settings(controller, float(cfg.control.gain), float(cfg.control.leak))
@@ -178,7 +178,10 @@ class SwitchingRunner:
         return self._active.at_boundary(obs)
 
     def awaited_training(self, obs: Obs) -> int:
-        return self._active.awaited_training(obs)  # a parked PO4AO waits for nothing: the loop is not its own
+        # a parked PO4AO waits for nothing: the loop is not its own
+        if self._po4ao is None or self._active is not self._po4ao:
+            return -1
+        return cast(Learning, self._active).awaited_training(obs)
 
     def park(self, obs: Obs) -> None:
         self._active.park(obs)

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from po4ao.actor.episodes import EpisodeRunner
-from po4ao.actor.runner import IntegratorRunner
+from po4ao.actor.runner import IntegratorRunner, Learning
 from po4ao.common import config
 from po4ao.common.control.networks import (
     Policy,
@@ -113,7 +113,7 @@ def _drive(runner, loop: Loop, pattern: str, log: list | None = None) -> list[m.
             loop.apply("held")
         if log is not None:
             log.append((obs, v, by, ch))
-        while (c := runner.take_finished()) is not None:
+        while isinstance(runner, Learning) and (c := runner.take_finished()) is not None:
             chunks.append(c)
     return chunks
 

@@ -15,7 +15,7 @@ from scipy.signal import lfilter
 
 from po4ao.actor.build import make_runner
 from po4ao.actor.modal_gains import ModalGainsRunner
-from po4ao.actor.runner import IntegratorRunner, Runner
+from po4ao.actor.runner import IntegratorRunner, Learning, Runner
 from po4ao.common import config
 from po4ao.common.control import modal_gains as mg
 from po4ao.common.transport.messages import Obs
@@ -211,8 +211,7 @@ def test_runner_is_a_runner_and_the_integrator_while_tuning():
         assert np.max(np.abs(va - vb)) < 1e-5
         loop_a.take(va)
         loop_b.take(vb)
-    assert runner.take_finished() is None and runner.offer_policy(object(), 5) is False
-    assert runner.build_policy({}, {}) is None and runner.prepare_next() is False
+    assert not isinstance(runner, Learning) and runner.prepare_next() is False  # no replay, no weights
     assert runner.counters["rows_integrator"] == 299 and runner.counters["modal_tunings"] == 0
     assert runner.episode == 1
 

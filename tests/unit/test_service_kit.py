@@ -172,7 +172,7 @@ def test_both_runners_implement_the_whole_runner_protocol_and_the_integrator_law
     """The frame loop asks no runner what it can do; in warm-up without noise PO4AO's runner gives
     the plant's integrator (the one law of po4ao.common.control.integrator), from the DM's command."""
     from po4ao.actor.episodes import EpisodeRunner
-    from po4ao.actor.runner import IntegratorRunner, Runner
+    from po4ao.actor.runner import IntegratorRunner, Learning, Runner
 
     cal = _calibration()
     n = int(cal.mask.sum())
@@ -192,11 +192,11 @@ def test_both_runners_implement_the_whole_runner_protocol_and_the_integrator_law
             r.prepare_next()
         assert np.array_equal(vs[0], want)
         applied = vs[0].astype(np.float32)
-    chunks = [r.take_finished() for r in runners]
-    assert chunks[0] is None and runners[0].episode == runners[1].episode == 2
-    assert chunks[1].episode == 0 and list(chunks[1].flags) == [m.FLAG_INTEGRATOR] * 10
+    chunk = runners[1].take_finished()
+    assert not isinstance(runners[0], Learning) and isinstance(runners[1], Learning)  # no replay, no weights
+    assert runners[0].episode == runners[1].episode == 2
+    assert chunk.episode == 0 and list(chunk.flags) == [m.FLAG_INTEGRATOR] * 10
     assert runners[0].counters["rows_integrator"] == runners[1].counters["rows_integrator"] == 24
-    assert runners[0].build_policy({}, {}) is None and not runners[0].offer_policy(object(), 1)
     assert runners[0].policy_version == 0
 
 
