@@ -39,7 +39,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -116,13 +116,54 @@ class LearnerCounters(Counters):
     """... whose first offending row's frame does not follow the previous row's [windows]."""
 
 
+class TrainerLike(Protocol):
+    """What the learner service drives: PO4AO's `po4ao.learner.training.Trainer`, or a test's stand-in
+    (`trainer_factory`)."""
+
+    version: int
+    """The newest policy version trained [-]."""
+    trained_on_episode: int
+    """The newest replay episode its policy was trained on (-1: none) [-]."""
+
+    @property
+    def warmup_done(self) -> bool:
+        """Whether the warm-up episodes are in (training may start)."""
+        ...
+
+    @property
+    def pretraining(self) -> bool:
+        """Whether the next cycle is a pre-training one."""
+        ...
+
+    def add_episode(self, obs: np.ndarray, actions: np.ndarray, warmup: bool, *, frames: np.ndarray | None = None,
+                    flags: np.ndarray | None = None, episode: int = -1) -> Any:
+        """One replay episode in; its training-window counts out (ValueError: too short)."""
+        ...
+
+    def train_cycle(self) -> dict[str, float]:
+        """One training cycle (dynamics, then policy); its figures."""
+        ...
+
+    def policy_message(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        """The policy to publish: (architecture, named float32 arrays)."""
+        ...
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a checkpoint keeps."""
+        ...
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        """Resume from a checkpoint's state (ValueError: other networks)."""
+        ...
+
+
 class LearnerService:
     """The learner on a bus (`Bus` or `FakeBus`). `run()` returns the summary, or None when no
     calibration came. `trainer_factory(cfg, mask, modal_basis, n_controlled, device)` replaces the
     `Trainer` (tests)."""
 
     def __init__(self, cfg: config_mod.Config, bus: BusLike, keys: Keys, opts: LearnerOptions, *,
-                 stop: threading.Event | None = None, trainer_factory: Callable[..., Any] | None = None,
+                 stop: threading.Event | None = None, trainer_factory: Callable[..., TrainerLike] | None = None,
                  recorder: Recorder | None = None, device: str = "cpu"):
         self.cfg, self.bus, self.keys, self.opts, self.device = cfg, bus, keys, opts, device
         self.stop = stop or threading.Event()
@@ -131,7 +172,7 @@ class LearnerService:
         self.replay = ReplayReceiver(bus, keys, logger=log)
         self.policy = PolicyPublisher(bus, keys, logger=log)
         self.rerun = recorder or Recorder("learner", None)
-        self.trainer: Any = None
+        self.trainer: TrainerLike | None = None
         self.n_act = 0
         self.state = "starting"
         self.last_stats: dict[str, float] = {}
@@ -179,7 +220,7 @@ class LearnerService:
             self.state = "waiting_warmup"
             log.info("learner ready: loop %r, device %s, precision %s (%s), %d actuators, %d controlled modes, version %d",
                      k.loop_name, self.device, getattr(self.trainer, "precision", "?"),
-                     getattr(self.trainer, "precision_why", "?"), self.n_act, cal.n_controlled, self.trainer.version)
+                     getattr(self.trainer, "precision_why", "?"), self.n_act, cal.n_controlled, self._t.version)
             try:
                 self._train()
             finally:
@@ -204,12 +245,19 @@ class LearnerService:
         checkpointing it (or one started without its checkpoint) would otherwise publish numbers
         the actor refuses as not newer."""
         seen = self.policy.newest_on_loop(stop=self.stop)
-        if seen > self.trainer.version:
+        if seen > self._t.version:
             log.warning("policy version %d is on the loop, newer than ours (%d): numbering continues after it",
-                        seen, self.trainer.version)
-            self.trainer.version = seen
+                        seen, self._t.version)
+            self._t.version = seen
 
-    def _build_trainer(self, mask: np.ndarray, modal_basis: np.ndarray, n_controlled: int):
+    @property
+    def _t(self) -> TrainerLike:
+        """The trainer, once the calibration came (everything but the status runs after it)."""
+        if self.trainer is None:
+            raise RuntimeError("the learner is not set up: no calibration yet")
+        return self.trainer
+
+    def _build_trainer(self, mask: np.ndarray, modal_basis: np.ndarray, n_controlled: int) -> TrainerLike:
         if self._make_trainer is not None:
             return self._make_trainer(self.cfg, mask, modal_basis, n_controlled, self.device)
         from .training import Trainer
@@ -219,7 +267,7 @@ class LearnerService:
 
     # -- training -----------------------------------------------------------------------------------
     def _train(self) -> None:
-        t, c, max_versions = self.trainer, self.counters, self.opts.max_versions
+        t, c, max_versions = self._t, self.counters, self.opts.max_versions
         announced = False
         while not self.stop.is_set():
             self._add(self.replay.take())
@@ -250,9 +298,9 @@ class LearnerService:
             c.cycles += 1
             self.last_stats = dict(stats)
             self.cycle_s_total += float(stats.get("cycle_s", 0.0))
-            row = {"cycle": c.cycles, "version": int(t.version), "t_s": time.monotonic() - self._t_start,
-                   "pretraining": bool(pretraining), "data_age_s": time.monotonic() - self._newest_at,
-                   **{k: float(stats[k]) for k in ("dynamics_loss", "policy_loss", "cycle_s", "replay_frames") if k in stats}}
+            row: dict[str, Any] = {"cycle": c.cycles, "version": int(t.version), "t_s": time.monotonic() - self._t_start,
+                                   "pretraining": bool(pretraining), "data_age_s": time.monotonic() - self._newest_at,
+                                   **{k: float(stats[k]) for k in ("dynamics_loss", "policy_loss", "cycle_s", "replay_frames") if k in stats}}
             self.history.append(row)
             self._to_rerun(row)
             if t.version == before:
@@ -293,7 +341,7 @@ class LearnerService:
         c = self.counters
         for chunk in chunks:
             try:
-                windows = self.trainer.add_episode(
+                windows = self._t.add_episode(
                     np.asarray(chunk.obs, np.float32), np.asarray(chunk.actions, np.float32), bool(chunk.warmup),
                     frames=np.asarray(chunk.frames, np.int64), flags=np.asarray(chunk.flags, np.uint8),
                     episode=int(chunk.episode))
@@ -321,9 +369,9 @@ class LearnerService:
                 c.policy_episodes += 1
 
     def _publish(self, reannounce: bool = False) -> None:
-        arch, tensors = self.trainer.policy_message()
-        self.policy.publish(int(self.trainer.version), arch, tensors,
-                            trained_on_episode=int(self.trainer.trained_on_episode), reannounce=reannounce)
+        arch, tensors = self._t.policy_message()
+        self.policy.publish(int(self._t.version), arch, tensors,
+                            trained_on_episode=int(self._t.trained_on_episode), reannounce=reannounce)
 
     def _to_rerun(self, row: dict[str, Any]) -> None:
         if not self.rerun.enabled:
@@ -344,13 +392,13 @@ class LearnerService:
         except ckpt.CheckpointError as exc:  # an old or foreign file: say so, never train on top of it
             raise OptionError(f"--checkpoint: {exc}") from None
         try:
-            self.trainer.load_state_dict(state)
+            self._t.load_state_dict(state)
         except ValueError as exc:  # made with other networks: say so, never train on top of it
             raise OptionError(f"--checkpoint {p}: {exc}") from None
-        self.counters.resumed_version = int(self.trainer.version)
+        self.counters.resumed_version = int(self._t.version)
         self.replay.resume(meta.get("replay_seq"))
         log.info("resumed from %s: policy version %d, warm-up done %s (saved %s)", p, self.counters.resumed_version,
-                 self.trainer.warmup_done, time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(meta.get("saved_unix_s", 0)))
+                 self._t.warmup_done, time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(meta.get("saved_unix_s", 0)))
                  if "saved_unix_s" in meta else "?")
 
     def _save(self, why: str) -> None:
@@ -359,12 +407,12 @@ class LearnerService:
         t0 = time.perf_counter()
         chunks, position = self.replay.take_with_position()  # the replay saved and the sequence position agree
         self._add(chunks)
-        ckpt.save(self.opts.checkpoint, self.trainer.state_dict(),
-                  {"loop": self.keys.loop_name, "scenario": self.cfg.name, "version": int(self.trainer.version),
+        ckpt.save(self.opts.checkpoint, self._t.state_dict(),
+                  {"loop": self.keys.loop_name, "scenario": self.cfg.name, "version": int(self._t.version),
                    "saved_unix_s": time.time(), "replay_seq": position})
         self.counters.checkpoints += 1
         self._last_checkpoint = time.monotonic()
-        log.info("checkpoint (%s): version %d saved to %s in %.2f s", why, self.trainer.version,
+        log.info("checkpoint (%s): version %d saved to %s in %.2f s", why, self._t.version,
                  self.opts.checkpoint, time.perf_counter() - t0)
 
     # -- control (on Zenoh's thread: sets flags the training loop reads between cycles) -------------------
@@ -406,7 +454,7 @@ class LearnerService:
 
     def _snapshot(self) -> tuple[str, dict, str]:
         msg = f"{self.cfg.name}, device {self.device}"
-        if self.last_stats:
+        if self.last_stats and self.trainer is not None:
             msg += f", version {self.trainer.version}"
         return self.state, self.status(), msg
 
