@@ -74,7 +74,7 @@ class RunOptions:
     reference_gain: float = 0.4
     """Gain of the reference integrator (the paper's on-sky setting) [-]."""
     gain_scan: list[float] = field(default_factory=list)
-    """Extra integrator gains to run, besides the reference (--gain-scan alone: 0.2 0.3 0.5 0.6 0.7 0.8 0.9) [-]."""
+    """Extra integrator gains to run, besides the reference (--gain-scan alone: 0.2 0.3 0.5 0.6 0.7 0.8 0.9 1.0 1.2 1.4) [-]."""
     controllers: list[str] = field(default_factory=list)
     """Actor controllers to run, in this order (integrator: with its gain scan; modal-gains, predictive, po4ao); default: integrator, po4ao."""
     skip_integrator: bool = False
@@ -97,7 +97,9 @@ class RunOptions:
     """Integrator phases run as the plant's own integrator, no actor, no bus (the same residual sequence, ~2.5x the frames/s; lockstep, no fault injection); --no-in-plant: over the bus."""
 
 
-DEFAULT_SCAN = [0.2, 0.3, 0.5, 0.6, 0.7, 0.8, 0.9]
+DEFAULT_SCAN = [0.2, 0.3, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.2, 1.4]
+"""The best-gain scan's gains [-]. Above 1: the pyramid's optical gains (0.5-0.7 on the paper's nights)
+lower the loop's effective gain to g x g_opt, and on night 3 the residual still fell at 0.9."""
 
 
 @dataclass
