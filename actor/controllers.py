@@ -16,7 +16,7 @@ preallocated buffers; the fallback where the kernel is not built) and the refere
 
 from __future__ import annotations
 
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 import torch
@@ -208,12 +208,12 @@ class PO4AOController:
         v_t - leak c_(t-1) into `expected` and the history. False if a_t is not finite (then only
         o_t went in). a_t: `last_action()` [command units, float32 (n_act,) each]."""
         assert self.policy is not None and self.fused
-        return cast("CompiledPolicy | CudaGraphPolicy", self._fast).step(obs, c_prev, leak, v_out, expected)
+        return self._fast.step(obs, c_prev, leak, v_out, expected)  # type: ignore[union-attr]  # fused: a compiled or CUDA engine
 
     def last_action(self) -> np.ndarray:
         """a_t of the last step_command (an internal buffer) [command units]."""
         assert self.fused
-        return cast("CompiledPolicy | CudaGraphPolicy", self._fast).last_action()
+        return self._fast.last_action()  # type: ignore[union-attr]  # fused: a compiled or CUDA engine
 
     def reference_step(self) -> np.ndarray:
         """The reference path: Policy.forward on the whole scaled state [command units]."""

@@ -373,8 +373,8 @@ class ActorService:
 
     def _ship_finished(self) -> int:
         n = 0
-        runner = self._loop[0]
-        while (chunk := runner.take_finished()) is not None:
+        runner = self.runner
+        while runner is not None and (chunk := runner.take_finished()) is not None:
             self.replay.ship(chunk)
             n += 1
         return n

@@ -31,7 +31,7 @@ import logging
 import math
 import threading
 from collections.abc import Callable
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 
@@ -179,9 +179,9 @@ class SwitchingRunner:
 
     def awaited_training(self, obs: Obs) -> int:
         # a parked PO4AO waits for nothing: the loop is not its own
-        if self._po4ao is None or self._active is not self._po4ao:
-            return -1
-        return cast(Learning, self._active).awaited_training(obs)
+        learner: Any = self._po4ao
+        in_loop = learner is not None and self._active is learner
+        return learner.awaited_training(obs) if in_loop else -1
 
     def park(self, obs: Obs) -> None:
         self._active.park(obs)
